@@ -1,0 +1,191 @@
+"""The one `rampguide` command and its subcommands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from rampguide import config
+from rampguide.config import ConfigError
+
+
+def _config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--site", type=Path, default=None,
+                   help=f"site file (default {config.DEFAULT_SITE.relative_to(config.ROOT)})")
+    p.add_argument("--params", type=Path, default=None,
+                   help=f"parameter file (default "
+                        f"{config.DEFAULT_PARAMS.relative_to(config.ROOT)})")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one key of the parameters, or of the site as site.KEY "
+                        "(repeatable), e.g. --set guidance.mode=gap --set site.ramp.r2.length_m=50")
+
+
+def _sim_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mainline-vph", type=float, help="mainline demand per lane, veh/h")
+    p.add_argument("--ramp-vph", type=float, help="ramp demand, veh/h")
+    p.add_argument("--mode", help="guidance mode: " + ", ".join(config.GUIDANCE_MODES))
+    p.add_argument("--cooperative", action="store_true", default=None,
+                   help="cooperative mainline (SUMO's cooperative behaviour)")
+    p.add_argument("--penetration", type=float, help="share of equipped ramp vehicles, 0..1")
+    p.add_argument("--workers", type=int, default=None,
+                   help="parallel SUMO processes (default: all cores)")
+    p.add_argument("--backend", choices=("libsumo", "traci"), default="libsumo")
+
+
+def _load(args: argparse.Namespace) -> config.Config:
+    extra = []
+    for flag, key in (("mainline_vph", "sim.mainline_vph"), ("ramp_vph", "sim.ramp_vph"),
+                      ("mode", "guidance.mode"), ("penetration", "sim.penetration")):
+        value = getattr(args, flag, None)
+        if value is not None:
+            extra.append(f"{key}={value}")
+    if getattr(args, "cooperative", None):
+        extra.append("sim.cooperative=true")
+    return config.load(args.site, args.params, list(args.overrides) + extra)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from sim.compare import format_summary, run_pairs, summarise, workers_default
+
+    cfg = _load(args)
+    if args.seeds < 1:
+        raise ConfigError(f"--seeds {args.seeds}: must be at least 1")
+    pairs: list[tuple[dict[str, Any], dict[str, Any]]] = []
+    tasks = [("compare", cfg, seed) for seed in range(args.first_seed,
+                                                       args.first_seed + args.seeds)]
+    run_pairs(tasks, args.workers or workers_default(),
+              lambda _k, _s, b, g: pairs.append((b, g)), backend=args.backend,
+              progress=not args.json and sys.stderr.isatty())
+    summary = summarise(pairs)
+    if args.json:
+        print(json.dumps(_json_safe(summary), indent=2, sort_keys=True))
+    else:
+        print(format_summary(cfg, summary))
+    return 0
+
+
+def _json_safe(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in d.items()}
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from sim.compare import workers_default
+    from sim.sweep import PRESETS, Series, Sweep, run_sweep
+
+    cfg = _load(args)
+    if args.preset in PRESETS:
+        sweep = PRESETS[args.preset]
+    elif args.preset == "custom":
+        if not args.axis or not args.values:
+            raise ConfigError("sweep custom needs --axis KEY and --values V1,V2,...")
+        sweep = Sweep("custom", f"Fuel saving by {args.axis}", args.axis, args.axis, (),
+                      (Series(cfg.params["guidance.mode"], {}),), paper={})
+    else:
+        raise ConfigError(f"unknown sweep preset '{args.preset}'; presets: "
+                          + ", ".join(PRESETS) + ", custom")
+    values = None
+    if args.values:
+        try:
+            values = [float(v) for v in args.values.split(",")]
+        except ValueError:
+            raise ConfigError(f"--values {args.values!r}: expected numbers separated by "
+                              "commas") from None
+    out = args.out or Path("out") / "sweeps" / sweep.name
+    rows = run_sweep(cfg, sweep, args.seeds, out, args.workers or workers_default(), values,
+                     first_seed=args.first_seed)
+    for r in rows:
+        print(f"{r['series']:>18} {sweep.axis_key}={r['value']:<8g} fuel saving median "
+              f"{100 * r['fuel_saving_median']:+6.1f}% (IQR {100 * r['fuel_saving_p25']:+.1f} "
+              f".. {100 * r['fuel_saving_p75']:+.1f}), collisions guided "
+              f"{r['collisions_guided']}")
+    print(f"wrote {out}/runs.csv, summary.csv, fuel_saving.png, table.md")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from sim.demo import run_demo
+
+    cfg = _load(args)
+    return run_demo(cfg, seeds=args.seeds, out_dir=args.out, workers=args.workers)
+
+
+def cmd_site_check(args: argparse.Namespace) -> int:
+    cfg = config.load(args.file, args.params, args.overrides)
+    s = cfg.site
+    print(f"site '{s.name}' from {args.file}: valid")
+    print(f"  mainline: {s.mainline_lanes} lane(s), {s.mainline_speed_limit_mps * 3.6:g} km/h, "
+          f"{s.upstream_length_m:g} m to the gore, {s.downstream_length_m:g} m after R3")
+    print(f"  R1 {s.r1_length_m:g} m at {s.r1_speed_limit_mps * 3.6:g} km/h, radius "
+          f"{s.r1_curve_radius_m:g} m; R2 {s.r2_length_m:g} m at "
+          f"{s.r2_speed_limit_mps * 3.6:g} km/h; R3 {s.r3_length_m:g} m, ends at station "
+          f"{s.r3_end_station_m:g} m")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rampguide",
+        description="Roadside speed guidance for on-ramp merging (Ji et al.) and its evaluation.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    demo = sub.add_parser("demo", help="quick baseline-against-guided comparison on the default "
+                                       "site: prints the summary and writes plots")
+    _config_args(demo)
+    demo.add_argument("--seeds", type=int, default=6)
+    demo.add_argument("--out", type=Path, default=Path("out") / "demo")
+    demo.add_argument("--workers", type=int, default=None)
+    demo.set_defaults(func=cmd_demo)
+
+    sim = sub.add_parser("sim", help="SUMO evaluation").add_subparsers(dest="sim_command",
+                                                                       required=True)
+    cmp_ = sim.add_parser("compare", help="baseline against guided over K seeds, one setting")
+    _config_args(cmp_)
+    _sim_args(cmp_)
+    cmp_.add_argument("--seeds", type=int, default=10)
+    cmp_.add_argument("--first-seed", type=int, default=1)
+    cmp_.add_argument("--json", action="store_true", help="print one JSON object")
+    cmp_.set_defaults(func=cmd_compare)
+
+    sw = sim.add_parser("sweep", help="a preset (fig9, fig10, r3, start-speed, penetration, "
+                                      "modes) or custom sweep, resumable")
+    sw.add_argument("preset")
+    _config_args(sw)
+    _sim_args(sw)
+    sw.add_argument("--seeds", type=int, default=100)
+    sw.add_argument("--first-seed", type=int, default=1)
+    sw.add_argument("--values", help="comma-separated values of the swept key")
+    sw.add_argument("--axis", help="with preset custom: the key to sweep")
+    sw.add_argument("--out", type=Path, default=None, help="output folder "
+                                                           "(default out/sweeps/PRESET)")
+    sw.set_defaults(func=cmd_sweep)
+
+    site = sub.add_parser("site", help="site files").add_subparsers(dest="site_command",
+                                                                    required=True)
+    chk = site.add_parser("check", help="validate a site file and print what it describes")
+    chk.add_argument("file", type=Path)
+    chk.add_argument("--params", type=Path, default=None)
+    chk.add_argument("--set", dest="overrides", action="append", default=[])
+    chk.set_defaults(func=cmd_site_check)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as err:
+        print(f"rampguide: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rampguide: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,335 @@
+"""Site and parameter files: TOML in, validated typed objects out.
+
+A site file describes one merge area (deploy/sites/*.toml); a parameter file holds the guidance and
+simulation settings (deploy/params/*.toml). Every key is declared once below with its type, unit
+and allowed values; a file with an unknown, missing or out-of-range key is rejected with an error
+that names the file, the key, the value and what is allowed. `--set KEY=VALUE` overrides one key:
+keys that start with `site.` address the site file, all others the parameter file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_SITE = ROOT / "deploy" / "sites" / "default.toml"
+DEFAULT_PARAMS = ROOT / "deploy" / "params" / "default.toml"
+
+
+class ConfigError(ValueError):
+    """A site file, parameter file or override that does not validate."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Key:
+    name: str
+    kind: type
+    help: str
+    lo: float | None = None
+    hi: float | None = None
+    choices: tuple[str, ...] | None = None
+
+    def allowed(self) -> str:
+        if self.choices is not None:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        if self.kind is bool:
+            return "true or false"
+        span = f" in [{self.lo:g}, {self.hi:g}]" if self.lo is not None else ""
+        return f"a {'whole number' if self.kind is int else 'number'}{span}"
+
+    def check(self, value: Any, where: str) -> Any:
+        bad = ConfigError(f"{where}: key '{self.name}' = {value!r} is not allowed: expected "
+                          f"{self.allowed()} ({self.help})")
+        if self.kind is bool:
+            if not isinstance(value, bool):
+                raise bad
+            return value
+        if self.kind is str:
+            if not isinstance(value, str) or (self.choices is not None
+                                              and value not in self.choices):
+                raise bad
+            return value
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise bad
+        if self.kind is int and (not isinstance(value, int)):
+            raise bad
+        if isinstance(value, float) and not math.isfinite(value):
+            raise bad
+        if self.lo is not None and not (self.lo <= value <= self.hi):
+            raise bad
+        return self.kind(value)
+
+    def parse(self, text: str, where: str) -> Any:
+        """Parse a command-line override value."""
+        if self.kind is bool:
+            low = text.strip().lower()
+            if low in ("true", "1", "yes"):
+                return self.check(True, where)
+            if low in ("false", "0", "no"):
+                return self.check(False, where)
+            return self.check(text, where)
+        if self.kind is str:
+            return self.check(text, where)
+        try:
+            number: Any = int(text) if self.kind is int else float(text)
+        except ValueError:
+            number = text
+        return self.check(number, where)
+
+
+SITE_KEYS: tuple[Key, ...] = (
+    Key("name", str, "short name of the merge area"),
+    Key("mainline.lanes", int, "through lanes of the mainline", 1, 4),
+    Key("mainline.speed_limit_kmh", float, "mainline speed limit, km/h", 30, 150),
+    Key("mainline.upstream_length_m", float,
+        "mainline length from where traffic enters to the gore, where the ramp meets the "
+        "mainline (station 0 of the road coordinates), m", 200, 5000),
+    Key("mainline.downstream_length_m", float, "mainline length after the end of R3, m", 100, 5000),
+    Key("ramp.r1.length_m", float, "R1: curved entry from the local road, m", 20, 2000),
+    Key("ramp.r1.speed_limit_kmh", float, "R1 speed limit, km/h (sets the R2 entry speed)", 10, 130),
+    Key("ramp.r1.curve_radius_m", float, "R1 curve radius, m (curvature 1/R)", 20, 10000),
+    Key("ramp.r2.length_m", float, "R2: straight acceleration segment before the gore, m", 10, 1000),
+    Key("ramp.r2.speed_limit_kmh", float, "R2 speed limit, km/h", 10, 150),
+    Key("ramp.r3.length_m", float,
+        "R3: merge lane beside the outer mainline lane, from the gore to where it ends, m",
+        20, 1000),
+)
+
+GUIDANCE_MODES = ("paper", "all", "gap")
+
+PARAM_KEYS: tuple[Key, ...] = (
+    Key("guidance.mode", str, "named guidance algorithm", choices=GUIDANCE_MODES),
+    Key("guidance.cycle_s", float, "guidance cycle, s (the paper: 1 s)", 0.1, 10),
+    Key("guidance.idm.a_max_mps2", float, "IDM a_m, maximum acceleration, m/s^2", 0.1, 5),
+    Key("guidance.idm.b_comf_mps2", float, "IDM b_n, desired deceleration, m/s^2", 0.1, 9),
+    Key("guidance.idm.s_min_m", float, "IDM s_min, minimum spacing, m", 0, 20),
+    Key("guidance.idm.t_headway_s", float, "IDM T_s, desired time headway, s", 0.1, 5),
+    Key("guidance.idm.delta", float, "IDM delta, free-drive exponent", 1, 10),
+    Key("guidance.idm.v_max_kmh", float,
+        "IDM v_max, km/h; 0 takes the site's mainline speed limit", 0, 150),
+    Key("guidance.mapping_window_m", float,
+        "R2 vehicles are mapped onto the mainline only within this distance of the gore "
+        "(clipped to R2's length; the paper maps from the R2 entry)", 1, 5000),
+    Key("guidance.virtual_position", str,
+        "how the target is placed on the mainline: same distance to the gore, or same time to "
+        "the gore at the mainline vehicle speed", choices=("distance", "time")),
+    Key("guidance.leader_range_m", float,
+        "a mainline vehicle farther ahead of the virtual vehicle than this is no leader "
+        "(free road)", 10, 2000),
+    Key("guidance.eligible.min_lead_gap_s", float,
+        "R3 lane-change eligibility: time gap to the mainline leader at least, s", 0, 5),
+    Key("guidance.eligible.min_lag_gap_s", float,
+        "R3 lane-change eligibility: time gap of the mainline follower at least, s", 0, 5),
+    Key("guidance.eligible.max_speed_diff_mps", float,
+        "R3 lane-change eligibility: |speed - target lane speed| at most, m/s", 0, 30),
+    Key("guidance.advise_in_r3", bool,
+        "advise R3 vehicles that are not yet eligible to change lanes (the paper: yes); "
+        "false leaves R3 to the driver"),
+    Key("guidance.gap.horizon_s", float,
+        "mode gap: how far ahead candidate gaps are predicted, s", 1, 60),
+    Key("guidance.gap.candidates", int, "mode gap: mainline gaps considered per vehicle", 1, 10),
+    Key("sim.step_s", float, "SUMO step length, s", 0.05, 1),
+    Key("sim.warmup_s", float, "simulated time before the measured window, s", 0, 3600),
+    Key("sim.window_s", float,
+        "measured window: the vehicle set is every vehicle scheduled to depart in it, s", 10, 7200),
+    Key("sim.drain_max_s", float,
+        "after the window the run goes on until every vehicle of the set has arrived, at most "
+        "this long, s", 0, 7200),
+    Key("sim.mainline_vph", float, "mainline demand per lane, veh/h", 0, 4000),
+    Key("sim.ramp_vph", float, "ramp demand, veh/h", 0, 2000),
+    Key("sim.penetration", float, "share of ramp vehicles that are equipped (OBU)", 0, 1),
+    Key("sim.cooperative", bool, "mainline drivers cooperate (SUMO's cooperative changes)"),
+    Key("sim.emission_class", str, "SUMO emission class of every vehicle"),
+    Key("sim.vtype.accel_mps2", float, "vehicle max acceleration, m/s^2", 0.1, 10),
+    Key("sim.vtype.decel_mps2", float, "vehicle comfortable deceleration, m/s^2", 0.1, 10),
+    Key("sim.vtype.emergency_decel_mps2", float, "vehicle emergency deceleration, m/s^2", 0.1, 15),
+    Key("sim.vtype.tau_s", float, "SUMO car-following headway tau, s", 0.1, 5),
+    Key("sim.vtype.min_gap_m", float, "standstill gap, m", 0, 10),
+    Key("sim.vtype.length_m", float, "vehicle length, m", 2, 20),
+    Key("sim.vtype.sigma", float, "driver imperfection (0 for IDM as in the paper)", 0, 1),
+    Key("sim.vtype.speed_dev", float, "spread of desired speeds (speedFactor deviation)", 0, 0.5),
+    Key("sim.ramp.lc_assertive", float,
+        "ramp drivers' lcAssertive: willingness to accept small gaps (SUMO default 1)", 0.1, 10),
+    Key("sim.hard_brake_mps2", float, "a deceleration beyond this counts as hard braking", 1, 10),
+)
+
+_SITE_INDEX = {k.name: k for k in SITE_KEYS}
+_PARAM_INDEX = {k.name: k for k in PARAM_KEYS}
+
+
+def _flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(_flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def _validate(flat: Mapping[str, Any], index: Mapping[str, Key], where: str) -> dict[str, Any]:
+    unknown = sorted(set(flat) - set(index))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key '{unknown[0]}'; allowed keys: "
+                          + ", ".join(sorted(index)))
+    missing = [name for name in index if name not in flat]
+    if missing:
+        raise ConfigError(f"{where}: missing key '{missing[0]}' ({index[missing[0]].help}; "
+                          f"expected {index[missing[0]].allowed()})")
+    return {name: index[name].check(flat[name], where) for name in index}
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from None
+
+
+@dataclasses.dataclass(frozen=True)
+class Site:
+    """One merge area. Road coordinates: station 0 is the gore (start of R3); ramp vehicles on R1
+    and R2 have negative stations (minus their distance to the gore along the ramp)."""
+
+    name: str
+    mainline_lanes: int
+    mainline_speed_limit_mps: float
+    upstream_length_m: float
+    downstream_length_m: float
+    r1_length_m: float
+    r1_speed_limit_mps: float
+    r1_curve_radius_m: float
+    r2_length_m: float
+    r2_speed_limit_mps: float
+    r3_length_m: float
+
+    @property
+    def r3_end_station_m(self) -> float:
+        return self.r3_length_m
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """A validated site plus parameters, kept also as flat key -> value maps for saving."""
+
+    site: Site
+    site_values: dict[str, Any]
+    params: dict[str, Any]
+    sources: tuple[str, ...]
+
+    def __getitem__(self, key: str) -> Any:
+        if key.startswith("site."):
+            return self.site_values[key[5:]]
+        return self.params[key]
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> Config:
+        """A copy with typed values replaced (used by sweeps)."""
+        site_values = dict(self.site_values)
+        params = dict(self.params)
+        for key, value in overrides.items():
+            if key.startswith("site."):
+                spec = _SITE_INDEX.get(key[5:])
+                if spec is None:
+                    raise ConfigError(f"override: unknown site key '{key}'")
+                site_values[key[5:]] = spec.check(value, "override")
+            else:
+                spec = _PARAM_INDEX.get(key)
+                if spec is None:
+                    raise ConfigError(f"override: unknown parameter key '{key}'")
+                params[key] = spec.check(value, "override")
+        return _build(site_values, params, self.sources + ("overrides",))
+
+    def to_toml(self) -> str:
+        """The exact configuration in use, to save beside a run's outputs."""
+        lines = [f"# rampguide configuration from {', '.join(self.sources)}", "[site]"]
+        lines += [f'"{k}" = {_toml_value(v)}' for k, v in self.site_values.items()]
+        lines.append("[params]")
+        lines += [f'"{k}" = {_toml_value(v)}' for k, v in self.params.items()]
+        return "\n".join(lines) + "\n"
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return repr(value)
+
+
+def _kmh(v: float) -> float:
+    return v / 3.6
+
+
+def _build(site_values: dict[str, Any], params: dict[str, Any],
+           sources: tuple[str, ...]) -> Config:
+    s = site_values
+    site = Site(
+        name=s["name"],
+        mainline_lanes=s["mainline.lanes"],
+        mainline_speed_limit_mps=_kmh(s["mainline.speed_limit_kmh"]),
+        upstream_length_m=s["mainline.upstream_length_m"],
+        downstream_length_m=s["mainline.downstream_length_m"],
+        r1_length_m=s["ramp.r1.length_m"],
+        r1_speed_limit_mps=_kmh(s["ramp.r1.speed_limit_kmh"]),
+        r1_curve_radius_m=s["ramp.r1.curve_radius_m"],
+        r2_length_m=s["ramp.r2.length_m"],
+        r2_speed_limit_mps=_kmh(s["ramp.r2.speed_limit_kmh"]),
+        r3_length_m=s["ramp.r3.length_m"],
+    )
+    if params["sim.vtype.emergency_decel_mps2"] < params["sim.vtype.decel_mps2"]:
+        raise ConfigError(
+            f"{', '.join(sources)}: key 'sim.vtype.emergency_decel_mps2' = "
+            f"{params['sim.vtype.emergency_decel_mps2']!r} must be at least "
+            f"'sim.vtype.decel_mps2' = {params['sim.vtype.decel_mps2']!r}")
+    return Config(site=site, site_values=dict(site_values), params=dict(params), sources=sources)
+
+
+def parse_overrides(items: Iterable[str]) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE")
+        key, value = item.split("=", 1)
+        key = key.strip()
+        if key.startswith("site."):
+            if key[5:] not in _SITE_INDEX:
+                raise ConfigError(f"--set {item!r}: unknown site key '{key}'; site keys: "
+                                  + ", ".join("site." + k for k in _SITE_INDEX))
+        elif key not in _PARAM_INDEX:
+            raise ConfigError(f"--set {item!r}: unknown key '{key}'; keys: "
+                              + ", ".join(_PARAM_INDEX) + ", or site.<key>")
+        out[key] = value
+    return out
+
+
+def load(site_path: Path | str | None = None, params_path: Path | str | None = None,
+         overrides: Iterable[str] = ()) -> Config:
+    """Read, validate and override a site and a parameter file."""
+    site_path = Path(site_path) if site_path else DEFAULT_SITE
+    params_path = Path(params_path) if params_path else DEFAULT_PARAMS
+    site_values = _validate(_flatten(_read_toml(site_path)), _SITE_INDEX, str(site_path))
+    params = _validate(_flatten(_read_toml(params_path)), _PARAM_INDEX, str(params_path))
+    for key, text in parse_overrides(overrides).items():
+        where = f"--set {key}={text}"
+        if key.startswith("site."):
+            site_values[key[5:]] = _SITE_INDEX[key[5:]].parse(text, where)
+        else:
+            params[key] = _PARAM_INDEX[key].parse(text, where)
+    return _build(site_values, params, (str(site_path), str(params_path)))
+
+
+def site_keys() -> dict[str, Key]:
+    return dict(_SITE_INDEX)
+
+
+def param_keys() -> dict[str, Key]:
+    return dict(_PARAM_INDEX)

@@ -1,0 +1,407 @@
+"""Dynamic speed guidance for on-ramp merging (Ji et al., section 2.3): the pure core.
+
+No SUMO, no clock, no I/O: a snapshot of vehicle states in road coordinates goes in, advice comes
+out. The same function runs in the SUMO evaluation, the live guidance service and replay.
+
+Road coordinates (see docs/GUIDANCE.md): every vehicle has a station in metres along the
+direction of travel, with station 0 at the gore, where the ramp meets the mainline and R3 begins.
+Ramp vehicles on R1/R2 have negative stations; R3 runs from 0 to the R3 length beside the outer
+mainline lane (lane 0). Mainline vehicles upstream of the gore have negative stations too.
+
+Each cycle performs the paper's four tasks:
+ 1. segment assignment: ramp vehicles into R1, R2, R3;
+ 2. R3 lane-change eligibility: the available gap and speed difference to the outer lane;
+ 3. target selection: the leading ineligible R3 vehicle, else the leading R2 vehicle;
+ 4. mapping the target onto the outer lane as a virtual vehicle, finding its leader there and
+    computing the IDM acceleration (equations 5-6) and the recommended speed.
+Modes `all` and `gap` extend task 3 and 4 (docs/GUIDANCE.md); `paper` is the paper's algorithm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from enum import StrEnum
+from typing import Any
+
+
+class Part(StrEnum):
+    MAINLINE = "mainline"
+    R1 = "r1"
+    R2 = "r2"
+    R3 = "r3"
+
+
+RAMP_PARTS = (Part.R1, Part.R2, Part.R3)
+
+
+class GuidanceInputError(ValueError):
+    """A snapshot, site or parameter set the core cannot use."""
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class VehicleState:
+    """One vehicle as the roadside sees it.
+
+    distance_m is measured along the vehicle's road part from that part's start (the mainline from
+    where traffic enters the site); lane counts mainline lanes from the outer one (0); it is
+    ignored on the ramp parts."""
+
+    vehicle_id: str
+    part: Part
+    distance_m: float
+    speed_mps: float
+    accel_mps2: float = 0.0
+    lane: int = 0
+    equipped: bool = False
+    length_m: float = 5.0
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Geometry:
+    """The parts of a site the core needs (lengths in m, speeds in m/s)."""
+
+    upstream_length_m: float
+    r1_length_m: float
+    r2_length_m: float
+    r3_length_m: float
+    mainline_speed_limit_mps: float
+
+    def station(self, v: VehicleState) -> float:
+        if v.part is Part.MAINLINE:
+            return v.distance_m - self.upstream_length_m
+        if v.part is Part.R1:
+            return v.distance_m - self.r1_length_m - self.r2_length_m
+        if v.part is Part.R2:
+            return v.distance_m - self.r2_length_m
+        return v.distance_m
+
+    def part_length(self, part: Part) -> float:
+        return {Part.R1: self.r1_length_m, Part.R2: self.r2_length_m,
+                Part.R3: self.r3_length_m}.get(part, math.inf)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class IdmParams:
+    a_max_mps2: float
+    b_comf_mps2: float
+    s_min_m: float
+    t_headway_s: float
+    delta: float
+    v_max_mps: float
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class GuidanceParams:
+    mode: str
+    cycle_s: float
+    idm: IdmParams
+    mapping_window_m: float
+    virtual_position: str
+    leader_range_m: float
+    min_lead_gap_s: float
+    min_lag_gap_s: float
+    max_speed_diff_mps: float
+    gap_horizon_s: float
+    gap_candidates: int
+    advise_in_r3: bool = True
+
+    @staticmethod
+    def from_config(params: Mapping[str, Any], mainline_speed_limit_mps: float) -> GuidanceParams:
+        v_max = params["guidance.idm.v_max_kmh"] / 3.6 or mainline_speed_limit_mps
+        return GuidanceParams(
+            mode=params["guidance.mode"],
+            cycle_s=params["guidance.cycle_s"],
+            idm=IdmParams(
+                a_max_mps2=params["guidance.idm.a_max_mps2"],
+                b_comf_mps2=params["guidance.idm.b_comf_mps2"],
+                s_min_m=params["guidance.idm.s_min_m"],
+                t_headway_s=params["guidance.idm.t_headway_s"],
+                delta=params["guidance.idm.delta"],
+                v_max_mps=v_max,
+            ),
+            mapping_window_m=params["guidance.mapping_window_m"],
+            virtual_position=params["guidance.virtual_position"],
+            leader_range_m=params["guidance.leader_range_m"],
+            min_lead_gap_s=params["guidance.eligible.min_lead_gap_s"],
+            min_lag_gap_s=params["guidance.eligible.min_lag_gap_s"],
+            max_speed_diff_mps=params["guidance.eligible.max_speed_diff_mps"],
+            gap_horizon_s=params["guidance.gap.horizon_s"],
+            gap_candidates=params["guidance.gap.candidates"],
+            advise_in_r3=params["guidance.advise_in_r3"],
+        )
+
+
+class State(StrEnum):
+    FOLLOW = "follow"  # following the virtual vehicle's mainline leader
+    FREE = "free"      # no leader in range: free-road term of IDM only
+    SLOT = "slot"      # mode gap: tracking the centre of a chosen mainline gap
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Advice:
+    vehicle_id: str
+    accel_mps2: float
+    speed_mps: float
+    leader_id: str | None
+    gap_m: float | None
+    virtual_station_m: float
+    state: State
+    reason: str
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Guidance:
+    advice: tuple[Advice, ...]
+    target_id: str | None
+    segments: dict[str, tuple[str, ...]]
+    eligible_r3: tuple[str, ...]
+    memory: dict[str, str | None] = dataclasses.field(default_factory=dict)
+
+
+def idm_accel(p: IdmParams, v: float, gap_m: float | None, leader_speed_mps: float | None) -> float:
+    """Equations 5-6: a = a_m [1 - (v/v_max)^delta - (s*/s)^2],
+    s* = s_min + T_s v + v dv / (2 sqrt(a_m b_n)), dv = v - v_leader. No leader: free road."""
+    free = 1.0 - (max(v, 0.0) / p.v_max_mps) ** p.delta
+    if gap_m is None or leader_speed_mps is None:
+        return p.a_max_mps2 * free
+    dv = v - leader_speed_mps
+    s_star = p.s_min_m + max(0.0, p.t_headway_s * v + v * dv / (2.0 * math.sqrt(
+        p.a_max_mps2 * p.b_comf_mps2)))
+    s = max(gap_m, 0.1)
+    return p.a_max_mps2 * (free - (s_star / s) ** 2)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class _Placed:
+    v: VehicleState
+    station: float
+
+
+def _check(snapshot: Sequence[VehicleState], geo: Geometry) -> None:
+    seen: set[str] = set()
+    for v in snapshot:
+        if not isinstance(v, VehicleState):
+            raise GuidanceInputError(f"snapshot entry {v!r} is not a VehicleState")
+        if v.vehicle_id in seen:
+            raise GuidanceInputError(f"vehicle '{v.vehicle_id}' appears twice in the snapshot")
+        seen.add(v.vehicle_id)
+        for name in ("distance_m", "speed_mps", "accel_mps2", "length_m"):
+            if not math.isfinite(getattr(v, name)):
+                raise GuidanceInputError(f"vehicle '{v.vehicle_id}': {name} is not finite")
+        if v.speed_mps < 0:
+            raise GuidanceInputError(
+                f"vehicle '{v.vehicle_id}': speed_mps {v.speed_mps} is negative")
+        if v.length_m <= 0:
+            raise GuidanceInputError(f"vehicle '{v.vehicle_id}': length_m must be positive")
+        if not isinstance(v.part, Part):
+            raise GuidanceInputError(f"vehicle '{v.vehicle_id}': unknown road part {v.part!r}")
+        limit = geo.part_length(v.part)
+        if v.part is not Part.MAINLINE and not (-1.0 <= v.distance_m <= limit + 1.0):
+            raise GuidanceInputError(
+                f"vehicle '{v.vehicle_id}': distance_m {v.distance_m} is outside {v.part.value} "
+                f"(0 to {limit} m)")
+
+
+def _virtual_station(t: _Placed, p: GuidanceParams, lane_speed_mps: float) -> float:
+    """Where the target stands as a virtual vehicle on the outer mainline lane."""
+    if p.virtual_position == "time" and t.station < 0 and t.v.speed_mps > 0.5:
+        return t.station / t.v.speed_mps * lane_speed_mps
+    return t.station
+
+
+def _lead_and_lag(outer: Sequence[_Placed], x: float) -> tuple[_Placed | None, _Placed | None]:
+    """Nearest outer-lane vehicle ahead of station x, and nearest at or behind it."""
+    lead = lag = None
+    for m in outer:  # sorted by station, front first
+        if m.station > x:
+            lead = m
+        else:
+            lag = m
+            break
+    return lead, lag
+
+
+def _eligible(r: _Placed, outer: Sequence[_Placed], p: GuidanceParams) -> bool:
+    """Task 2: an R3 vehicle may change lanes now: enough gap ahead and behind on the outer lane
+    and a small speed difference to it."""
+    lead, lag = _lead_and_lag(outer, r.station)
+    v = r.v.speed_mps
+    lane_speed = v
+    if lead is not None:
+        gap = lead.station - lead.v.length_m - r.station
+        if gap < max(p.idm.s_min_m, p.min_lead_gap_s * v):
+            return False
+        lane_speed = lead.v.speed_mps
+    if lag is not None:
+        gap = r.station - r.v.length_m - lag.station
+        if gap < max(p.idm.s_min_m, p.min_lag_gap_s * lag.v.speed_mps):
+            return False
+        if lead is None:
+            lane_speed = lag.v.speed_mps
+    return abs(v - lane_speed) <= p.max_speed_diff_mps
+
+
+def _advise_following(t: _Placed, x_virtual: float, leader: _Placed | None,
+                      p: GuidanceParams, reason: str) -> Advice:
+    v = t.v.speed_mps
+    if leader is not None and leader.station - x_virtual > p.leader_range_m:
+        leader = None
+    if leader is None:
+        a = idm_accel(p.idm, v, None, None)
+        gap = None
+        state = State.FREE
+        reason += "; no mainline leader in range: free road"
+    else:
+        gap = leader.station - leader.v.length_m - x_virtual
+        a = idm_accel(p.idm, v, gap, leader.v.speed_mps)
+        state = State.FOLLOW
+    a = max(a, -9.0)
+    speed = min(max(v + a * p.cycle_s, 0.0), p.idm.v_max_mps)
+    return Advice(t.v.vehicle_id, a, speed, None if leader is None else leader.v.vehicle_id,
+                  gap, x_virtual, state, reason)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class _Slot:
+    front: _Placed | None
+    back: _Placed | None
+    centre_m: float  # where the ego's front should be, station
+    speed_mps: float
+    offset_m: float  # predicted ego - centre at the merge on a natural acceleration profile
+
+
+def _slots(x_virtual: float, v: float, length_m: float, lane: Sequence[_Placed],
+           p: GuidanceParams) -> list[_Slot]:
+    """Mode gap: the gaps of the outer lane (front first) that are long enough for the ego."""
+    out = []
+    n = len(lane)
+    v_free = p.idm.v_max_mps
+    # lane[idx] is the first vehicle at or behind the ego; only a few gaps either side count.
+    idx = next((i for i, x in enumerate(lane) if x.station <= x_virtual), n)
+    for k in range(max(0, idx - p.gap_candidates), min(n, idx + p.gap_candidates) + 1):
+        front = lane[k - 1] if k >= 1 else None
+        back = lane[k] if k < n else None
+        speeds = [x.v.speed_mps for x in (front, back) if x is not None]
+        v_gap = sum(speeds) / len(speeds) if speeds else v_free
+        s_lead = p.idm.s_min_m + p.min_lead_gap_s * v_gap
+        s_lag = p.idm.s_min_m + p.min_lag_gap_s * v_gap
+        hi = front.station - front.v.length_m - s_lead if front is not None else math.inf
+        lo = back.station + length_m + s_lag if back is not None else -math.inf
+        if lo > hi:
+            continue
+        if math.isinf(hi) and math.isinf(lo):
+            centre = x_virtual
+        elif math.isinf(hi):
+            centre = max(lo + s_lead, x_virtual)
+        elif math.isinf(lo):
+            centre = min(hi - s_lag, x_virtual)
+        else:
+            centre = 0.5 * (lo + hi)
+        # On its own the ego would accelerate at a_m to the gap's speed: it loses (or gains)
+        # (v_gap - v)^2 / (2 a_m) on the gap by the time it has matched speed.
+        dv = v_gap - v
+        drift = -dv * abs(dv) / (2.0 * p.idm.a_max_mps2)
+        out.append(_Slot(front, back, centre, v_gap, x_virtual + drift - centre))
+    return out
+
+
+def _slot_accel(x_virtual: float, v: float, slot: _Slot, p: GuidanceParams) -> float:
+    """Track the slot: a critically damped pull onto its centre and speed, bounded by the IDM
+    limits (never above the free-road term, never below -b_n)."""
+    k_pos, k_speed = 0.0625, 0.5  # s^-2, s^-1: natural frequency 0.25 rad/s, damping 1
+    a = k_pos * (slot.centre_m - x_virtual) + k_speed * (slot.speed_mps - v)
+    free = p.idm.a_max_mps2 * (1.0 - (max(v, 0.0) / p.idm.v_max_mps) ** p.idm.delta)
+    return min(max(a, -p.idm.b_comf_mps2), free)
+
+
+def advise(snapshot: Sequence[VehicleState], geo: Geometry, p: GuidanceParams,
+           memory: Mapping[str, str | None] | None = None) -> Guidance:
+    """One guidance cycle over a snapshot of the merge area.
+
+    `memory` is the `memory` of the previous cycle's Guidance (mode gap keeps each vehicle's
+    chosen gap unless a clearly better one appears); the other modes ignore it."""
+    memory = memory or {}
+    chosen: dict[str, str | None] = {}
+    if p.mode not in ("paper", "all", "gap"):
+        raise GuidanceInputError(f"unknown guidance mode '{p.mode}'")
+    _check(snapshot, geo)
+    placed = [_Placed(v, geo.station(v)) for v in snapshot]
+    # Task 1: segment assignment (front first).
+    seg = {part: sorted((x for x in placed if x.v.part is part), key=lambda x: -x.station)
+           for part in RAMP_PARTS}
+    # The outer lane near the merge area: from well behind the R1 entry to the leader range
+    # beyond the end of R3.
+    near_lo = -(geo.r1_length_m + geo.r2_length_m) - p.leader_range_m
+    near_hi = geo.r3_length_m + p.leader_range_m
+    outer = sorted((x for x in placed if x.v.part is Part.MAINLINE and x.v.lane == 0
+                    and near_lo <= x.station <= near_hi), key=lambda x: -x.station)
+    # Task 2: lane-change eligibility of R3 vehicles.
+    eligible = {x.v.vehicle_id for x in seg[Part.R3] if _eligible(x, outer, p)}
+    window = min(p.mapping_window_m, geo.r2_length_m)
+    in_window = [x for x in seg[Part.R2] if x.station >= -window]
+    ineligible_r3 = [x for x in seg[Part.R3] if x.v.vehicle_id not in eligible]
+    # Task 3: the on-ramp target: leading ineligible R3 vehicle, else leading R2 vehicle.
+    # Only equipped vehicles can receive advice, so the target is chosen among them.
+    r3_candidates = ineligible_r3 if p.advise_in_r3 else []
+    candidates = [x for x in r3_candidates + in_window if x.v.equipped]
+    target = candidates[0] if candidates else None
+    guided = candidates if p.mode in ("all", "gap") else candidates[:1]
+    lane_speed = (sum(m.v.speed_mps for m in outer) / len(outer)) if outer else p.idm.v_max_mps
+    advice: list[Advice] = []
+    claimed: list[_Placed] = []  # mode gap: slots taken by ramp vehicles ahead
+    for g in guided:
+        # Task 4: the virtual vehicle and its leader.
+        x_v = _virtual_station(g, p, lane_speed)
+        where = "R3, not yet eligible to change" if g.v.part is Part.R3 else "R2"
+        if p.mode == "paper":
+            lead, _ = _lead_and_lag(outer, x_v)
+            reason = f"target in {where}: follow nearest mainline leader"
+        elif p.mode == "all":
+            # Ramp vehicles ahead are mapped too, so a platoon on the ramp spreads into gaps.
+            ahead = [x for x in outer if x.station > x_v] + [
+                _Placed(r.v, _virtual_station(r, p, lane_speed))
+                for r in ineligible_r3 + in_window
+                if r is not g and _virtual_station(r, p, lane_speed) > x_v]
+            lead = min(ahead, key=lambda x: x.station) if ahead else None
+            reason = f"{where}: follow nearest vehicle ahead on the merged order"
+        else:
+            lane = sorted(outer + claimed, key=lambda x: -x.station)
+            slots = _slots(x_v, g.v.speed_mps, g.v.length_m, lane, p)
+            # Ramp order is fixed: no slot ahead of a gap already claimed by a ramp vehicle
+            # in front of this one.
+            if claimed:
+                last = min(c.station for c in claimed)
+                slots = [sl for sl in slots if sl.centre_m < last]
+            if not slots:
+                lead, _ = _lead_and_lag(outer, x_v)
+                advice.append(_advise_following(g, x_v, lead, p,
+                                                f"{where}: no gap long enough: follow nearest"))
+                chosen[g.v.vehicle_id] = None
+                continue
+            best = min(slots, key=lambda sl: abs(sl.offset_m))
+            prev = memory.get(g.v.vehicle_id, "")
+            kept = [sl for sl in slots if (sl.front.v.vehicle_id if sl.front else None) == prev]
+            if kept and abs(kept[0].offset_m) < abs(best.offset_m) + 15.0:
+                best = kept[0]
+            front_id = best.front.v.vehicle_id if best.front else None
+            chosen[g.v.vehicle_id] = front_id
+            a = _slot_accel(x_v, g.v.speed_mps, best, p)
+            speed = min(max(g.v.speed_mps + a * p.cycle_s, 0.0), p.idm.v_max_mps)
+            claimed.append(_Placed(g.v, best.centre_m))
+            advice.append(Advice(g.v.vehicle_id, a, speed, front_id,
+                                 None if best.front is None else
+                                 best.front.station - best.front.v.length_m - x_v,
+                                 x_v, State.SLOT,
+                                 f"{where}: gap behind {front_id or 'open road'}, "
+                                 f"{best.centre_m - x_v:+.0f} m to its centre"))
+            continue
+        advice.append(_advise_following(g, x_v, lead, p, reason))
+    return Guidance(
+        advice=tuple(advice),
+        target_id=None if target is None else target.v.vehicle_id,
+        segments={part.value: tuple(x.v.vehicle_id for x in seg[part]) for part in RAMP_PARTS},
+        eligible_r3=tuple(x.v.vehicle_id for x in seg[Part.R3] if x.v.vehicle_id in eligible),
+        memory=chosen,
+    )

@@ -1,0 +1,382 @@
+"""One simulation arm (baseline or guided) of one seed, driven through libsumo (or traci).
+
+The guided arm calls the same guidance core as the live service every guidance cycle and makes
+each advised vehicle follow its advice the way a driver follows an OBU screen: it changes speed
+smoothly to the recommended speed over one cycle (SUMO's slowDown), never faster than its own
+car-following model allows behind the vehicle it can see ahead of it.
+
+Measured vehicle set: every vehicle *scheduled* to depart in the window [warmup, warmup+window].
+Both arms run until every vehicle of the set has arrived (or drain_max_s after the window), so a
+vehicle that waits longer, queues or crawls in one arm is counted in full there. A vehicle held
+back at insertion (the ramp queue reaching back past the network's start) idles: its wait is
+charged at the emission model's idle fuel rate.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import subprocess
+import tempfile
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from rampguide.config import Config
+from services.guidance.core import (
+    Geometry,
+    GuidanceParams,
+    Part,
+    VehicleState,
+    advise,
+)
+from sim.demand import make_trips, write_routes
+from sim.network import (
+    EDGE_MAIN_DOWN,
+    EDGE_MAIN_UP,
+    EDGE_MERGE,
+    EDGE_R1,
+    EDGE_R2,
+    build_network,
+)
+
+# laneChangeMode bits: strategic 01, cooperative 01/00, speed gain 01, keep right 01,
+# respect others 10, sublane 01. SUMO's default is 1621; without cooperative changes 1617.
+LCM_COOPERATIVE = 1621
+LCM_NON_COOPERATIVE = 1617
+
+
+def _sumo_binary() -> str:
+    import sumo
+
+    return str(Path(sumo.SUMO_HOME) / "bin" / "sumo")
+
+
+@lru_cache(maxsize=8)
+def idle_fuel_mg_per_s(emission_class: str) -> float:
+    """The emission model's fuel rate of a car standing still, from SUMO's own
+    emissionsDrivingCycle tool."""
+    import sumo
+
+    tool = Path(sumo.SUMO_HOME) / "bin" / "emissionsDrivingCycle"
+    with tempfile.TemporaryDirectory(prefix="rampguide-idle-") as tmp:
+        cyc = Path(tmp) / "idle.csv"
+        cyc.write_text("0;0\n1;0\n2;0\n")
+        out = Path(tmp) / "out.csv"
+        res = subprocess.run([str(tool), "-t", str(cyc), "-e", emission_class, "-o", str(out),
+                              "--compute-a"], capture_output=True, text=True, check=False)
+        if res.returncode != 0:
+            raise RuntimeError(f"emission class '{emission_class}' is not known to SUMO: "
+                               f"{res.stderr.strip() or res.stdout.strip()}")
+        last = out.read_text().strip().splitlines()[-1].split(";")
+        return float(last[9])
+
+
+@dataclasses.dataclass
+class VehicleRecord:
+    vehicle_id: str
+    ramp: bool
+    equipped: bool
+    scheduled_s: float
+    depart_s: float | None = None
+    arrive_s: float | None = None
+    fuel_mg: float = 0.0
+    hard_brakes: int = 0
+    braking: bool = False
+    min_ttc_s: float = math.inf
+    advised: bool = False
+
+
+@dataclasses.dataclass
+class ArmResult:
+    seed: int
+    guided: bool
+    set_size: int
+    set_ramp: int
+    set_main: int
+    unfinished: int
+    fuel_g: float
+    fuel_g_ramp: float
+    fuel_g_main: float
+    idle_fuel_g: float
+    ramp_travel_time_s: float
+    main_travel_time_s: float
+    ramp_time_loss_s: float
+    main_time_loss_s: float
+    throughput_vph: float
+    ramp_queue_max: int
+    ramp_queue_mean: float
+    insertion_delay_s: float
+    main_insertion_delay_s: float
+    collisions: int
+    teleports: int
+    hard_brakes: int
+    min_ttc_s: float
+    advised_vehicles: int
+    advice_count: int
+    sim_end_s: float
+    vehicle_steps: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+class _Prepared:
+    """Network and route files for one (config, seed), shared by both arms."""
+
+    def __init__(self, cfg: Config, seed: int, folder: Path) -> None:
+        self.net = build_network(cfg.site, folder / "site.net.xml")
+        self.trips = make_trips(cfg.params, cfg.site.mainline_lanes, seed)
+        self.routes = write_routes(self.trips, cfg.params, folder / f"seed{seed}.rou.xml")
+
+
+def _snapshot(results: dict[str, dict[int, Any]], geo: Geometry,
+              records: dict[str, VehicleRecord], vars_: Any) -> list[VehicleState]:
+    upstream = geo.upstream_length_m
+    out: list[VehicleState] = []
+    for vid, r in results.items():
+        road = r[vars_.VAR_ROAD_ID]
+        pos = r[vars_.VAR_LANEPOSITION]
+        lane = r[vars_.VAR_LANE_INDEX]
+        if road == EDGE_MAIN_UP:
+            part, dist, ln = Part.MAINLINE, pos, lane
+        elif road == EDGE_MERGE:
+            if lane == 0:
+                part, dist, ln = Part.R3, pos, 0
+            else:
+                part, dist, ln = Part.MAINLINE, upstream + pos, lane - 1
+        elif road == EDGE_MAIN_DOWN:
+            part, dist, ln = Part.MAINLINE, upstream + geo.r3_length_m + pos, lane
+        elif road == EDGE_R1:
+            part, dist, ln = Part.R1, pos, 0
+        elif road == EDGE_R2:
+            part, dist, ln = Part.R2, pos, 0
+        else:
+            continue
+        rec = records[vid]
+        out.append(VehicleState(vid, part, dist, max(r[vars_.VAR_SPEED], 0.0),
+                                r[vars_.VAR_ACCELERATION], ln, rec.equipped,
+                                r[vars_.VAR_LENGTH]))
+    return out
+
+
+def run_arm(cfg: Config, seed: int, guided: bool, *, prepared: _Prepared | None = None,
+            backend: str = "libsumo", workdir: Path | None = None,
+            trace: dict[str, list[tuple[float, float, float]]] | None = None) -> ArmResult:
+    """Run one arm. `trace`, when given, collects (time, station-like position, speed) of every
+    vehicle per step, for tests and plots."""
+    if backend == "libsumo":
+        import libsumo as traci
+    elif backend == "traci":
+        import traci
+    else:
+        raise ValueError(f"unknown SUMO backend '{backend}' (libsumo or traci)")
+    from traci import constants as tc
+
+    p = cfg.params
+    site = cfg.site
+    with tempfile.TemporaryDirectory(prefix="rampguide-sim-") as tmp:
+        folder = Path(workdir) if workdir else Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        prep = prepared or _Prepared(cfg, seed, folder)
+        step = p["sim.step_s"]
+        t_w0 = p["sim.warmup_s"]
+        t_w1 = t_w0 + p["sim.window_s"]
+        t_max = t_w1 + p["sim.drain_max_s"]
+        cmd = [_sumo_binary(), "-n", str(prep.net), "-r", str(prep.routes),
+               "--step-length", str(step), "--seed", str(seed), "--no-step-log", "true",
+               "--no-warnings", "true", "--collision.action", "warn",
+               "--collision.check-junctions", "true", "--collision.mingap-factor", "0",
+               "--time-to-teleport", "300", "--max-depart-delay", "-1",
+               "--end", str(t_max + 1)]
+        traci.start(cmd)
+        try:
+            return _loop(traci, tc, cfg, seed, guided, prep, step, t_w0, t_w1, t_max, trace)
+        finally:
+            traci.close()
+
+
+def _loop(traci: Any, tc: Any, cfg: Config, seed: int, guided: bool, prep: _Prepared,
+          step: float, t_w0: float, t_w1: float, t_max: float,
+          trace: dict[str, list[tuple[float, float, float]]] | None) -> ArmResult:
+    p = cfg.params
+    site = cfg.site
+    geo = Geometry(site.upstream_length_m, site.r1_length_m, site.r2_length_m,
+                   site.r3_length_m, site.mainline_speed_limit_mps)
+    gparams = GuidanceParams.from_config(p, site.mainline_speed_limit_mps)
+    lcm = LCM_COOPERATIVE if p["sim.cooperative"] else LCM_NON_COOPERATIVE
+    hard = -p["sim.hard_brake_mps2"]
+    records = {tr.vehicle_id: VehicleRecord(tr.vehicle_id, tr.ramp, tr.equipped, tr.depart_s)
+               for tr in prep.trips}
+    in_set = {vid for vid, r in records.items() if t_w0 <= r.scheduled_s < t_w1}
+    pending = set(in_set)
+    sub_vars = [tc.VAR_ROAD_ID, tc.VAR_LANEPOSITION, tc.VAR_LANE_INDEX, tc.VAR_SPEED,
+                tc.VAR_ACCELERATION, tc.VAR_FUELCONSUMPTION, tc.VAR_LENGTH]
+    ramp_roads = {EDGE_R1, EDGE_R2}
+    cycle_steps = max(1, round(p["guidance.cycle_s"] / step))
+    collisions: set[tuple[str, str]] = set()
+    teleports = 0
+    queue_samples: list[int] = []
+    advice_count = 0
+    vehicle_steps = 0
+    k = 0
+    t = 0.0
+    ramp_ids_sorted = sorted((r.scheduled_s, vid) for vid, r in records.items() if r.ramp)
+    ramp_sched_idx = 0
+    ramp_departed = 0
+    memory: dict[str, str | None] = {}
+    while True:
+        traci.simulationStep()
+        k += 1
+        t = k * step
+        for vid in traci.simulation.getDepartedIDList():
+            rec = records[vid]
+            rec.depart_s = t - step
+            traci.vehicle.subscribe(vid, sub_vars)
+            traci.vehicle.subscribeLeader(vid, 200.0)
+            if not rec.ramp:
+                traci.vehicle.setLaneChangeMode(vid, lcm)
+            else:
+                ramp_departed += 1
+        for vid in traci.simulation.getArrivedIDList():
+            records[vid].arrive_s = t
+            pending.discard(vid)
+        teleports += traci.simulation.getStartingTeleportNumber()
+        if traci.simulation.getCollidingVehiclesNumber():
+            for c in traci.simulation.getCollisions():
+                collisions.add((c.collider, c.victim))
+        results = traci.vehicle.getAllSubscriptionResults()
+        vehicle_steps += len(results)
+        stopped_on_ramp = 0
+        for vid, r in results.items():
+            rec = records[vid]
+            if vid not in in_set:
+                continue
+            fuel_rate = r[tc.VAR_FUELCONSUMPTION]
+            if fuel_rate > 0:  # INVALID (< 0) while a vehicle teleports
+                rec.fuel_mg += fuel_rate * step
+            acc = r[tc.VAR_ACCELERATION]
+            if acc < hard:
+                if not rec.braking:
+                    rec.hard_brakes += 1
+                rec.braking = True
+            else:
+                rec.braking = False
+            lead = r.get(tc.VAR_LEADER)
+            v = r[tc.VAR_SPEED]
+            if lead and lead[0]:
+                lr = results.get(lead[0])
+                if lr is not None:
+                    closing = v - lr[tc.VAR_SPEED]
+                    if closing > 0.1:
+                        ttc = max(lead[1], 0.0) / closing
+                        if ttc < rec.min_ttc_s:
+                            rec.min_ttc_s = ttc
+            if rec.ramp and v < 1.0 and (r[tc.VAR_ROAD_ID] in ramp_roads or (
+                    r[tc.VAR_ROAD_ID] == EDGE_MERGE and r[tc.VAR_LANE_INDEX] == 0)):
+                stopped_on_ramp += 1
+            if trace is not None:
+                trace.setdefault(vid, []).append((t, r[tc.VAR_ROAD_ID], r[tc.VAR_LANEPOSITION],
+                                                  v, r[tc.VAR_LANE_INDEX]))
+        while (ramp_sched_idx < len(ramp_ids_sorted)
+               and ramp_ids_sorted[ramp_sched_idx][0] <= t):
+            ramp_sched_idx += 1
+        backlog = ramp_sched_idx - ramp_departed
+        if t_w0 <= t < t_w1:
+            queue_samples.append(stopped_on_ramp + backlog)
+        if guided and k % cycle_steps == 0:
+            snap = _snapshot(results, geo, records, tc)
+            g = advise(snap, geo, gparams, memory)
+            memory = g.memory
+            for a in g.advice:
+                traci.vehicle.slowDown(a.vehicle_id, a.speed_mps, gparams.cycle_s)
+                records[a.vehicle_id].advised = True
+                advice_count += 1
+        if t >= t_w1 and not pending:
+            break
+        if t >= t_max:
+            break
+    return _summarise(cfg, seed, guided, records, in_set, collisions, teleports, queue_samples,
+                      advice_count, t, vehicle_steps, geo)
+
+
+def _free_flow_s(rec: VehicleRecord, cfg: Config) -> float:
+    s = cfg.site
+    v_main = s.mainline_speed_limit_mps
+    main_len = s.r3_length_m + s.downstream_length_m
+    if rec.ramp:
+        return (s.r1_length_m / s.r1_speed_limit_mps + s.r2_length_m / s.r2_speed_limit_mps
+                + main_len / v_main)
+    return (s.upstream_length_m + main_len) / v_main
+
+
+def _summarise(cfg: Config, seed: int, guided: bool, records: dict[str, VehicleRecord],
+               in_set: set[str], collisions: set[tuple[str, str]], teleports: int,
+               queue_samples: list[int], advice_count: int, t_end: float,
+               vehicle_steps: int, geo: Geometry) -> ArmResult:
+    idle = idle_fuel_mg_per_s(cfg.params["sim.emission_class"])
+    w0 = cfg.params["sim.warmup_s"]
+    w1 = w0 + cfg.params["sim.window_s"]
+    fuel_ramp = fuel_main = idle_total = 0.0
+    tt = {True: [], False: []}
+    loss = {True: [], False: []}
+    delay = 0.0
+    main_delay = 0.0
+    unfinished = 0
+    brakes = 0
+    min_ttc = math.inf
+    for vid in in_set:
+        rec = records[vid]
+        depart = rec.depart_s if rec.depart_s is not None else t_end
+        wait = max(0.0, depart - rec.scheduled_s)
+        if rec.ramp:
+            delay += wait
+        else:
+            main_delay += wait
+            wait = 0.0  # mainline demand beyond the upstream capacity: not the merge's doing
+        fuel = rec.fuel_mg + wait * idle
+        idle_total += wait * idle
+        if rec.ramp:
+            fuel_ramp += fuel
+        else:
+            fuel_main += fuel
+        brakes += rec.hard_brakes
+        min_ttc = min(min_ttc, rec.min_ttc_s)
+        if rec.arrive_s is None:
+            unfinished += 1
+            continue
+        # Ramp: from the scheduled time (its queue is the merge's doing); mainline: from entry.
+        travel = rec.arrive_s - (rec.scheduled_s if rec.ramp else depart)
+        tt[rec.ramp].append(travel)
+        loss[rec.ramp].append(travel - _free_flow_s(rec, cfg))
+    arrivals_in_window = sum(1 for r in records.values()
+                             if r.arrive_s is not None and w0 <= r.arrive_s < w1)
+
+    def mean(xs: list[float]) -> float:
+        return sum(xs) / len(xs) if xs else float("nan")
+
+    n_ramp = sum(1 for v in in_set if records[v].ramp)
+    return ArmResult(
+        seed=seed, guided=guided, set_size=len(in_set), set_ramp=n_ramp,
+        set_main=len(in_set) - n_ramp, unfinished=unfinished,
+        fuel_g=(fuel_ramp + fuel_main) / 1000.0, fuel_g_ramp=fuel_ramp / 1000.0,
+        fuel_g_main=fuel_main / 1000.0, idle_fuel_g=idle_total / 1000.0,
+        ramp_travel_time_s=mean(tt[True]), main_travel_time_s=mean(tt[False]),
+        ramp_time_loss_s=mean(loss[True]), main_time_loss_s=mean(loss[False]),
+        throughput_vph=arrivals_in_window / (w1 - w0) * 3600.0,
+        ramp_queue_max=max(queue_samples, default=0),
+        ramp_queue_mean=mean([float(q) for q in queue_samples]) if queue_samples else 0.0,
+        insertion_delay_s=delay, main_insertion_delay_s=main_delay, collisions=len(collisions), teleports=teleports,
+        hard_brakes=brakes, min_ttc_s=min_ttc if math.isfinite(min_ttc) else 1e9,
+        advised_vehicles=sum(1 for v in in_set if records[v].advised),
+        advice_count=advice_count, sim_end_s=t_end, vehicle_steps=vehicle_steps,
+    )
+
+
+def run_pair(cfg: Config, seed: int, backend: str = "libsumo") -> tuple[ArmResult, ArmResult]:
+    """Baseline and guided arm of one seed on the same network and demand."""
+    with tempfile.TemporaryDirectory(prefix="rampguide-pair-") as tmp:
+        prep = _Prepared(cfg, seed, Path(tmp))
+        base = run_arm(cfg, seed, False, prepared=prep, backend=backend)
+        guided = run_arm(cfg, seed, True, prepared=prep, backend=backend)
+    return base, guided

@@ -1,0 +1,241 @@
+"""Sweeps: the paper's figures as named presets, any config key as an axis, resumable.
+
+A sweep is a list of series (e.g. non-cooperative / cooperative) times a list of values of one
+swept key, each point run over N seeds. Every finished pair is appended to runs.jsonl in the
+output folder at once, so a re-run skips what is done. Outputs: runs.csv (one row per arm and
+seed), summary.csv (one row per point), fuel_saving.png (median and interquartile band over
+seeds) and table.md (beside the paper's reported values).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from rampguide.config import Config, ConfigError
+from sim.compare import run_pairs, summarise
+
+
+@dataclasses.dataclass(frozen=True)
+class Series:
+    label: str
+    overrides: dict[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class Sweep:
+    name: str
+    title: str
+    axis_key: str
+    axis_label: str
+    values: tuple[float, ...]
+    series: tuple[Series, ...]
+    # What the paper reports for this figure, in words and numbers read off its text.
+    paper: dict[str, str]
+    fixed: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+PRESETS: dict[str, Sweep] = {
+    "fig9": Sweep(
+        name="fig9",
+        title="Fuel saving by ramp demand, mainline 2000 veh/h/lane (paper Figure 9)",
+        axis_key="sim.ramp_vph", axis_label="ramp demand (veh/h)",
+        values=(100, 200, 300, 400, 500, 600, 700, 800),
+        series=(Series("non-cooperative", {"sim.cooperative": False}),
+                Series("cooperative", {"sim.cooperative": True})),
+        fixed={"sim.mainline_vph": 2000.0},
+        paper={
+            "non-cooperative": "18% at 100 veh/h rising to nearly 90%; the baseline ramp "
+                               "congests from 300-400 veh/h",
+            "cooperative": "a stable 10%-20%, falling beyond 600 veh/h",
+        },
+    ),
+    "fig10": Sweep(
+        name="fig10",
+        title="Fuel saving by mainline demand, ramp 200 veh/h (paper Figure 10)",
+        axis_key="sim.mainline_vph", axis_label="mainline demand (veh/h/lane)",
+        values=(400, 800, 1200, 1600, 2000, 2400, 2800, 3000),
+        series=(Series("R2 = 100 m", {"site.ramp.r2.length_m": 100.0}),
+                Series("R2 = 50 m", {"site.ramp.r2.length_m": 50.0})),
+        fixed={"sim.ramp_vph": 200.0},
+        paper={
+            "R2 = 100 m": "over 25% at low mainline demand, falling beyond 1600 veh/h/lane, "
+                          "sometimes negative at 3000",
+            "R2 = 50 m": "better than R2 = 100 m at high mainline demand",
+        },
+    ),
+    "r3": Sweep(
+        name="r3", title="Fuel saving by R3 (merge lane) length",
+        axis_key="site.ramp.r3.length_m", axis_label="R3 length (m)",
+        values=(75, 100, 150, 200, 300), series=(Series("non-cooperative", {}),),
+        paper={"non-cooperative": "examined in the paper, no figure given"},
+    ),
+    "start-speed": Sweep(
+        name="start-speed", title="Fuel saving by start speed at the R2 entry",
+        axis_key="site.ramp.r1.speed_limit_kmh", axis_label="speed entering R2 (km/h)",
+        values=(20, 30, 40, 50, 60, 70), series=(Series("non-cooperative", {}),),
+        paper={"non-cooperative": "examined in the paper, no figure given"},
+    ),
+    "penetration": Sweep(
+        name="penetration", title="Fuel saving by share of equipped ramp vehicles",
+        axis_key="sim.penetration", axis_label="penetration rate",
+        values=(0.0, 0.25, 0.5, 0.75, 1.0), series=(Series("non-cooperative", {}),),
+        paper={"non-cooperative": "not examined in the paper"},
+    ),
+    "modes": Sweep(
+        name="modes", title="Guidance modes against each other by ramp demand, mainline "
+                            "2000 veh/h/lane",
+        axis_key="sim.ramp_vph", axis_label="ramp demand (veh/h)",
+        values=(100, 200, 300, 400, 600),
+        series=(Series("paper", {"guidance.mode": "paper"}),
+                Series("all", {"guidance.mode": "all"}),
+                Series("gap", {"guidance.mode": "gap"})),
+        fixed={"sim.mainline_vph": 2000.0},
+        paper={},
+    ),
+}
+
+
+def point_key(series: Series, axis_key: str, value: float) -> str:
+    return json.dumps({"series": series.label, axis_key: value}, sort_keys=True)
+
+
+def _load_done(path: Path) -> dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]]:
+    done: dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]] = {}
+    if not path.exists():
+        return done
+    with open(path) as fh:
+        for n, line in enumerate(fh, 1):
+            try:
+                row = json.loads(line)
+                done[(row["point"], int(row["seed"]))] = (row["baseline"], row["guided"])
+            except (ValueError, KeyError, TypeError):
+                # A line cut short by an interrupted run: that pair is simply run again.
+                continue
+    return done
+
+
+def run_sweep(cfg: Config, sweep: Sweep, seeds: int, out_dir: Path, workers: int,
+              values: Sequence[float] | None = None, progress: bool = True,
+              first_seed: int = 1) -> list[dict[str, Any]]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "config.toml").write_text(cfg.to_toml())
+    store = out_dir / "runs.jsonl"
+    done = _load_done(store)
+    values = tuple(values) if values is not None else sweep.values
+    base_cfg = cfg.with_overrides(sweep.fixed) if sweep.fixed else cfg
+    point_cfg: dict[str, Config] = {}
+    tasks = []
+    for series in sweep.series:
+        for value in values:
+            key = point_key(series, sweep.axis_key, value)
+            try:
+                pc = base_cfg.with_overrides({**series.overrides, sweep.axis_key: value})
+            except ConfigError as err:
+                raise ConfigError(f"sweep '{sweep.name}', point {key}: {err}") from None
+            point_cfg[key] = pc
+            for seed in range(first_seed, first_seed + seeds):
+                if (key, seed) not in done:
+                    tasks.append((key, pc, seed))
+
+    with open(store, "a") as fh:
+        def on_done(key: str, seed: int, b: dict[str, Any], g: dict[str, Any]) -> None:
+            fh.write(json.dumps({"point": key, "seed": seed, "baseline": b, "guided": g}) + "\n")
+            fh.flush()
+            done[(key, seed)] = (b, g)
+
+        run_pairs(tasks, workers, on_done, progress=progress, label=f"sweep {sweep.name}")
+
+    rows = []
+    for series in sweep.series:
+        for value in values:
+            key = point_key(series, sweep.axis_key, value)
+            pairs = [done[(key, s)] for s in range(first_seed, first_seed + seeds)]
+            summary = summarise(pairs)
+            rows.append({"series": series.label, "value": value, **summary})
+    _write_outputs(sweep, rows, done, point_cfg, out_dir, seeds, first_seed, values)
+    return rows
+
+
+def _write_outputs(sweep: Sweep, rows: list[dict[str, Any]],
+                   done: dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]],
+                   point_cfg: dict[str, Config], out_dir: Path, seeds: int, first_seed: int,
+                   values: Sequence[float]) -> None:
+    with open(out_dir / "summary.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0].keys()))
+        w.writeheader()
+        w.writerows(rows)
+    with open(out_dir / "runs.csv", "w", newline="") as fh:
+        writer = None
+        for series in sweep.series:
+            for value in values:
+                key = point_key(series, sweep.axis_key, value)
+                for seed in range(first_seed, first_seed + seeds):
+                    b, g = done[(key, seed)]
+                    for arm in (b, g):
+                        row = {"series": series.label, sweep.axis_key: value,
+                               "arm": "guided" if arm["guided"] else "baseline", **arm}
+                        if writer is None:
+                            writer = csv.DictWriter(fh, fieldnames=list(row.keys()))
+                            writer.writeheader()
+                        writer.writerow(row)
+    plot_sweep(sweep, rows, out_dir / "fuel_saving.png")
+    (out_dir / "table.md").write_text(markdown_table(sweep, rows, seeds))
+
+
+def plot_sweep(sweep: Sweep, rows: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
+    for series in sweep.series:
+        pts = [r for r in rows if r["series"] == series.label]
+        x = [r["value"] for r in pts]
+        med = [100 * r["fuel_saving_median"] for r in pts]
+        lo = [100 * r["fuel_saving_p25"] for r in pts]
+        hi = [100 * r["fuel_saving_p75"] for r in pts]
+        (line,) = ax.plot(x, med, marker="o", label=f"{series.label} (median)")
+        ax.fill_between(x, lo, hi, alpha=0.2, color=line.get_color(),
+                        label=f"{series.label} (25-75%)")
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_xlabel(sweep.axis_label)
+    ax.set_ylabel("fuel saving, eq. 7 (%)")
+    n = rows[0]["runs"] if rows else 0
+    ax.set_title(f"{sweep.title}\n{n} seeds per point", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def markdown_table(sweep: Sweep, rows: list[dict[str, Any]], seeds: int) -> str:
+    out = [f"### {sweep.title}", "",
+           f"{seeds} seeds per point; fuel saving by equation 7 over the same vehicle set; "
+           "median with the interquartile range over seeds.", ""]
+    if sweep.paper:
+        out.append("The paper reports (text of section 4.2; its figures carry no numbers): ")
+        out += [f"- {k}: {v}" for k, v in sweep.paper.items()]
+        out.append("")
+    out.append(f"| series | {sweep.axis_label} | fuel saving median | IQR | baseline g/veh | "
+               "guided g/veh | ramp travel s (base / guided) | mainline time loss s "
+               "(base / guided) | hard brakes (base / guided) | collisions (base / guided) | "
+               "teleports (base / guided) |")
+    out.append("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        out.append(
+            f"| {r['series']} | {r['value']:g} | {100 * r['fuel_saving_median']:+.1f}% | "
+            f"{100 * r['fuel_saving_p25']:+.1f}% .. {100 * r['fuel_saving_p75']:+.1f}% | "
+            f"{r['baseline_fuel_g_per_veh']:.1f} | {r['guided_fuel_g_per_veh']:.1f} | "
+            f"{r['ramp_travel_time_s_baseline']:.1f} / {r['ramp_travel_time_s_guided']:.1f} | "
+            f"{r['mainline_time_loss_s_baseline']:.2f} / {r['mainline_time_loss_s_guided']:.2f}"
+            f" | {r['hard_brakes_baseline']} / {r['hard_brakes_guided']} | "
+            f"{r['collisions_baseline']} / {r['collisions_guided']} | "
+            f"{r['teleports_baseline']} / {r['teleports_guided']} |")
+    return "\n".join(out) + "\n"

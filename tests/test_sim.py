@@ -1,0 +1,131 @@
+"""SUMO integration through real libsumo, on short horizons."""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+
+import pytest
+
+from rampguide import config
+from sim.demand import make_trips
+from sim.network import EDGE_MERGE, EDGE_R2, build_network
+from sim.runner import run_arm, run_pair
+
+pytestmark = pytest.mark.sumo
+
+SHORT = ["sim.warmup_s=60", "sim.window_s=120", "sim.drain_max_s=200"]
+
+
+def test_network_matches_the_site(tmp_path):
+    cfg = config.load(overrides=["site.ramp.r2.length_m=50", "site.ramp.r3.length_m=120"])
+    net = build_network(cfg.site, tmp_path / "n.net.xml")
+    root = ET.parse(net).getroot()
+    lanes = {ln.get("id"): float(ln.get("length")) for e in root.iter("edge")
+             if not e.get("function") for ln in e.iter("lane")}
+    assert lanes[f"{EDGE_R2}_0"] == pytest.approx(50.0, abs=0.1)
+    assert lanes[f"{EDGE_MERGE}_0"] == pytest.approx(120.0, abs=0.1)
+    assert f"{EDGE_MERGE}_1" in lanes and f"{EDGE_MERGE}_2" not in lanes  # 1 mainline lane
+    # The merge lane R3 leads nowhere: ramp vehicles must change lanes before it ends.
+    assert not [c for c in root.iter("connection")
+                if c.get("from") == EDGE_MERGE and c.get("fromLane") == "0"]
+
+
+def test_mainline_of_a_seed_does_not_depend_on_ramp_demand():
+    a = config.load(overrides=["sim.ramp_vph=0"])
+    b = config.load(overrides=["sim.ramp_vph=500"])
+    main_a = [t for t in make_trips(a.params, 1, 3) if not t.ramp]
+    main_b = [t for t in make_trips(b.params, 1, 3) if not t.ramp]
+    assert main_a == main_b and len(main_a) > 100
+
+
+def _station(road: str, pos: float, site: config.Site) -> float:
+    return {"main_up": pos - site.upstream_length_m, "merge": pos,
+            "main_down": site.r3_length_m + pos}.get(road, float("nan"))
+
+
+def _mainline_deviation_before_merges(cooperative: bool, ramp_vph: float = 500.0,
+                                     extra: tuple[str, ...] = ()) -> tuple[float, int]:
+    """Run the baseline with ramp traffic and without; the largest position difference (m) of
+    any mainline vehicle from the mainline-only run before a ramp vehicle has entered its lane
+    ahead of it (the only way a non-cooperative mainline may be affected), and how many
+    vehicles were compared."""
+    over = SHORT + list(extra) + [f"sim.ramp_vph={ramp_vph}",
+                                  f"sim.cooperative={str(cooperative).lower()}"]
+    cfg = config.load(overrides=over)
+    ref_cfg = config.load(overrides=over[:-2] + ["sim.ramp_vph=0",
+                                                 f"sim.cooperative={str(cooperative).lower()}"])
+    with_ramp: dict = {}
+    reference: dict = {}
+    run_arm(cfg, 5, False, trace=with_ramp)
+    run_arm(ref_cfg, 5, False, trace=reference)
+    site = cfg.site
+    merges = []  # (time, station) of every ramp vehicle entering the outer mainline lane
+    for vid, rows in with_ramp.items():
+        if vid.startswith("r."):
+            for t, road, pos, _v, lane in rows:
+                if (road == EDGE_MERGE and lane >= 1) or road == "main_down":
+                    merges.append((t, _station(road, pos, site)))
+                    break
+    assert merges, "no ramp vehicle merged: the test scenario is empty"
+    worst = 0.0
+    compared = 0
+    for vid, ref_rows in reference.items():
+        rows = {r[0]: r for r in with_ramp.get(vid, [])}
+        ref_by_t = {r[0]: r for r in ref_rows}
+        # The first merge landing ahead of this vehicle (before it entered, all are ahead).
+        t_in = ref_rows[0][0]
+        t_aff = min((t for t, x in merges if t < t_in or (
+            t in ref_by_t and x > _station(ref_by_t[t][1], ref_by_t[t][2], site))),
+            default=1e9)
+        before = [t for t in ref_by_t if t < t_aff - 1e-9]
+        if not before:
+            continue
+        compared += 1
+        for t in before:
+            x_ref = _station(ref_by_t[t][1], ref_by_t[t][2], site)
+            if t not in rows:  # not on the road at all: held back at insertion, or gone
+                worst = max(worst, math.inf)
+                continue
+            worst = max(worst, abs(_station(rows[t][1], rows[t][2], site) - x_ref))
+    return worst, compared
+
+
+# Ramp drivers that need help (lcAssertive 1): where a cooperative mainline visibly yields.
+NEEDY = ("sim.ramp.lc_assertive=1", "sim.window_s=240")
+
+
+def test_non_cooperative_mainline_is_untouched_by_ramp_traffic():
+    # Identical up to floating-point noise: SUMO's sums differ by ~1e-12 m when other vehicles
+    # exist, and IDM's string instability near capacity grows that to centimetres.
+    worst, compared = _mainline_deviation_before_merges(False, 300, NEEDY)
+    assert compared >= 8
+    assert worst < 0.5
+    # The same with the calibrated (assertive) ramp drivers of the evaluation.
+    worst, compared = _mainline_deviation_before_merges(False, 300, ("sim.window_s=240",))
+    assert compared >= 8
+    assert worst < 1.0
+
+
+def test_cooperative_mainline_does_yield_so_the_check_can_fail():
+    worst, compared = _mainline_deviation_before_merges(True, 300, NEEDY)
+    assert compared >= 8
+    assert worst > 10.0  # mainline drivers slowed by tens of metres to let a car in
+
+
+@pytest.mark.parametrize("mode", config.GUIDANCE_MODES)
+def test_guided_arm_has_no_collisions_and_advises(mode):
+    cfg = config.load(overrides=SHORT + [f"guidance.mode={mode}", "sim.ramp_vph=500"])
+    res = run_arm(cfg, 2, True)
+    assert res.collisions == 0
+    assert res.advice_count > 50 and res.advised_vehicles >= 3
+    assert res.unfinished == 0
+
+
+def test_same_seed_same_result_and_arms_share_the_vehicle_set():
+    cfg = config.load(overrides=SHORT)
+    b1, g1 = run_pair(cfg, 4)
+    b2 = run_arm(cfg, 4, False)
+    assert b1.fuel_g == pytest.approx(b2.fuel_g)
+    assert (b1.set_size, b1.set_ramp) == (g1.set_size, g1.set_ramp)
+    assert b1.advice_count == 0 and g1.advice_count > 0
