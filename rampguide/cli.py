@@ -107,6 +107,28 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from sim.calibrate import calibrate, markdown
+    from sim.compare import workers_default
+
+    cfg = _load(args)
+    try:
+        key_values = [float(v) for v in args.key_values.split(",")]
+        ramp_values = [float(v) for v in args.ramp_values.split(",")]
+    except ValueError:
+        raise ConfigError("--key-values and --ramp-values take numbers separated by "
+                          "commas") from None
+    config.param_keys()  # the key is checked by with_overrides below
+    rows = calibrate(cfg, args.key, key_values, ramp_values, args.seeds,
+                     args.workers or workers_default())
+    text = markdown(rows, args.key, cfg.params["sim.mainline_vph"])
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from sim.demo import run_demo
 
@@ -163,6 +185,16 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", type=Path, default=None, help="output folder "
                                                            "(default out/sweeps/PRESET)")
     sw.set_defaults(func=cmd_sweep)
+
+    cal = sim.add_parser("calibrate", help="baseline only: where the unguided ramp congests")
+    _config_args(cal)
+    _sim_args(cal)
+    cal.add_argument("--key", default="sim.ramp.lc_assertive")
+    cal.add_argument("--key-values", default="1,2,3,4")
+    cal.add_argument("--ramp-values", default="100,200,300,400,500,600,800")
+    cal.add_argument("--seeds", type=int, default=5)
+    cal.add_argument("--out", type=Path, default=None, help="also write the table here")
+    cal.set_defaults(func=cmd_calibrate)
 
     site = sub.add_parser("site", help="site files").add_subparsers(dest="site_command",
                                                                     required=True)

@@ -89,11 +89,14 @@ SITE_KEYS: tuple[Key, ...] = (
     Key("mainline.upstream_length_m", float,
         "mainline length from where traffic enters to the gore, where the ramp meets the "
         "mainline (station 0 of the road coordinates), m", 200, 5000),
-    Key("mainline.downstream_length_m", float, "mainline length after the end of R3, m", 100, 5000),
+    Key("mainline.downstream_length_m", float, "mainline length after the end of R3, m",
+        100, 5000),
     Key("ramp.r1.length_m", float, "R1: curved entry from the local road, m", 20, 2000),
-    Key("ramp.r1.speed_limit_kmh", float, "R1 speed limit, km/h (sets the R2 entry speed)", 10, 130),
+    Key("ramp.r1.speed_limit_kmh", float, "R1 speed limit, km/h (sets the R2 entry speed)",
+        10, 130),
     Key("ramp.r1.curve_radius_m", float, "R1 curve radius, m (curvature 1/R)", 20, 10000),
-    Key("ramp.r2.length_m", float, "R2: straight acceleration segment before the gore, m", 10, 1000),
+    Key("ramp.r2.length_m", float, "R2: straight acceleration segment before the gore, m",
+        10, 1000),
     Key("ramp.r2.speed_limit_kmh", float, "R2 speed limit, km/h", 10, 150),
     Key("ramp.r3.length_m", float,
         "R3: merge lane beside the outer mainline lane, from the gore to where it ends, m",
@@ -127,9 +130,10 @@ PARAM_KEYS: tuple[Key, ...] = (
         "R3 lane-change eligibility: time gap of the mainline follower at least, s", 0, 5),
     Key("guidance.eligible.max_speed_diff_mps", float,
         "R3 lane-change eligibility: |speed - target lane speed| at most, m/s", 0, 30),
-    Key("guidance.advise_in_r3", bool,
-        "advise R3 vehicles that are not yet eligible to change lanes (the paper: yes); "
-        "false leaves R3 to the driver"),
+    Key("guidance.advise_in_r3", str,
+        "advise R3 vehicles that are not yet eligible to change lanes: 'mode' = as the mode "
+        "says (paper and all: yes, as the paper does; gap: no, R3 is left to the driver), "
+        "'always' or 'never'", choices=("mode", "always", "never")),
     Key("guidance.gap.horizon_s", float,
         "mode gap: how far ahead candidate gaps are predicted, s", 1, 60),
     Key("guidance.gap.candidates", int, "mode gap: mainline gaps considered per vehicle", 1, 10),

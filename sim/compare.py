@@ -43,15 +43,22 @@ def run_pairs(tasks: Sequence[tuple[Any, Config, int]], workers: int,
     t0 = time.monotonic()
     done = 0
 
+    tty = sys.stderr.isatty()
+    last_line = [-1]
+
     def report() -> None:
         if not progress:
             return
         frac = done / total
-        bar = "#" * int(frac * 30)
         el = time.monotonic() - t0
         eta = el / done * (total - done) if done else 0.0
-        sys.stderr.write(f"\r{label} [{bar:<30}] {done}/{total} pairs, "
-                         f"{el / 60:.1f} min, eta {eta / 60:.1f} min ")
+        text = (f"{label} [{'#' * int(frac * 30):<30}] {done}/{total} pairs, "
+                f"{el / 60:.1f} min, eta {eta / 60:.1f} min")
+        if tty:
+            sys.stderr.write("\r" + text + " ")
+        elif int(frac * 20) != last_line[0]:  # a log file: one line per 5 %
+            last_line[0] = int(frac * 20)
+            sys.stderr.write(text + "\n")
         sys.stderr.flush()
 
     report()
@@ -69,7 +76,7 @@ def run_pairs(tasks: Sequence[tuple[Any, Config, int]], workers: int,
                 on_done(key, seed, b, g)
                 done += 1
                 report()
-    if progress:
+    if progress and tty:
         sys.stderr.write("\n")
 
 
@@ -94,8 +101,14 @@ def summarise(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[st
     def total(arm: int, key: str) -> int:
         return int(sum(p[arm][key] for p in pairs))
 
+    ramp_savings = [1.0 - g["fuel_g_ramp"] / b["fuel_g_ramp"] for b, g in pairs
+                    if b["fuel_g_ramp"] > 0]
+    main_savings = [1.0 - g["fuel_g_main"] / b["fuel_g_main"] for b, g in pairs
+                    if b["fuel_g_main"] > 0]
     out: dict[str, Any] = {
         "runs": len(pairs),
+        "ramp_fuel_saving_median": _q(ramp_savings, 50),
+        "mainline_fuel_saving_median": _q(main_savings, 50),
         "fuel_saving_median": _q(savings, 50),
         "fuel_saving_p25": _q(savings, 25),
         "fuel_saving_p75": _q(savings, 75),
@@ -142,6 +155,8 @@ def format_summary(cfg: Config, s: dict[str, Any]) -> str:
         f"  fuel saving (eq. 7), median over seeds: {s['fuel_saving_median']:+.1%}  "
         f"(IQR {s['fuel_saving_p25']:+.1%} .. {s['fuel_saving_p75']:+.1%}; "
         f"pooled {s['fuel_saving_pooled']:+.1%})",
+        f"    of which: ramp vehicles {s['ramp_fuel_saving_median']:+.1%}, mainline vehicles "
+        f"{s['mainline_fuel_saving_median']:+.1%} (medians)",
         "",
         f"  {'':32}{'baseline':>12}{'guided':>12}",
     ]

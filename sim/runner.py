@@ -174,7 +174,6 @@ def run_arm(cfg: Config, seed: int, guided: bool, *, prepared: _Prepared | None 
     from traci import constants as tc
 
     p = cfg.params
-    site = cfg.site
     with tempfile.TemporaryDirectory(prefix="rampguide-sim-") as tmp:
         folder = Path(workdir) if workdir else Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
@@ -366,7 +365,8 @@ def _summarise(cfg: Config, seed: int, guided: bool, records: dict[str, VehicleR
         throughput_vph=arrivals_in_window / (w1 - w0) * 3600.0,
         ramp_queue_max=max(queue_samples, default=0),
         ramp_queue_mean=mean([float(q) for q in queue_samples]) if queue_samples else 0.0,
-        insertion_delay_s=delay, main_insertion_delay_s=main_delay, collisions=len(collisions), teleports=teleports,
+        insertion_delay_s=delay, main_insertion_delay_s=main_delay,
+        collisions=len(collisions), teleports=teleports,
         hard_brakes=brakes, min_ttc_s=min_ttc if math.isfinite(min_ttc) else 1e9,
         advised_vehicles=sum(1 for v in in_set if records[v].advised),
         advice_count=advice_count, sim_end_s=t_end, vehicle_steps=vehicle_steps,

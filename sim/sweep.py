@@ -86,6 +86,19 @@ PRESETS: dict[str, Sweep] = {
         values=(0.0, 0.25, 0.5, 0.75, 1.0), series=(Series("non-cooperative", {}),),
         paper={"non-cooperative": "not examined in the paper"},
     ),
+    "horizon": Sweep(
+        name="horizon", title="Does the measured window change the result? (window length)",
+        axis_key="sim.window_s", axis_label="measured window (s)",
+        values=(300, 600, 1200),
+        series=(Series("fig9: ramp 400, non-coop.", {"sim.mainline_vph": 2000.0,
+                                                       "sim.ramp_vph": 400.0}),
+                Series("fig9: ramp 600, coop.", {"sim.mainline_vph": 2000.0,
+                                                  "sim.ramp_vph": 600.0,
+                                                  "sim.cooperative": True}),
+                Series("fig10: mainline 1600", {"sim.mainline_vph": 1600.0,
+                                                "sim.ramp_vph": 200.0})),
+        paper={},
+    ),
     "modes": Sweep(
         name="modes", title="Guidance modes against each other by ramp demand, mainline "
                             "2000 veh/h/lane",
@@ -109,7 +122,7 @@ def _load_done(path: Path) -> dict[tuple[str, int], tuple[dict[str, Any], dict[s
     if not path.exists():
         return done
     with open(path) as fh:
-        for n, line in enumerate(fh, 1):
+        for line in fh:
             try:
                 row = json.loads(line)
                 done[(row["point"], int(row["seed"]))] = (row["baseline"], row["guided"])

@@ -151,16 +151,23 @@ def test_time_mapping_places_slow_vehicle_farther_back():
     assert adv.virtual_station_m == pytest.approx(-50.0 / 12.5 * 25.0)
 
 
-def test_gap_mode_accelerates_into_the_gap_ahead_instead_of_braking():
-    # Nearest mainline leader just ahead, its follower close behind the ego, a long empty
-    # stretch ahead of the leader: paper follows (brakes); gap chooses the open road ahead.
-    veh = [r2("a", -40.0, 24.0), main("lead", -32.0, 24.0), main("back", -70.0, 24.0)]
+def test_gap_mode_brakes_gently_into_a_gap_that_fits_where_paper_brakes_hard():
+    # The virtual vehicle overlaps the nearest mainline car ("lead", 4 m ahead): the paper's
+    # IDM brakes at emergency strength; gap mode drops back into the 50 m gap behind "lead".
+    veh = [r2("a", -40.0, 24.0), main("lead", -36.0, 24.0), main("back", -90.0, 24.0),
+           main("front", 100.0, 24.0)]
     paper = advise(veh, GEO, params("paper")).advice[0]
     gap = advise(veh, GEO, params("gap")).advice[0]
-    assert paper.leader_id == "lead" and paper.accel_mps2 < 0
-    assert gap.state is State.SLOT
-    assert gap.leader_id is None  # open road ahead of "lead"
-    assert gap.accel_mps2 > 0
+    assert paper.leader_id == "lead" and paper.accel_mps2 < -4.0
+    assert gap.state is State.SLOT and gap.leader_id == "lead"
+    assert -params().idm.b_comf_mps2 <= gap.accel_mps2 < 0.0
+
+
+def test_gap_mode_on_an_empty_mainline_accelerates_like_a_free_driver():
+    p = params("gap")
+    adv = advise([r2("a", -60.0, 15.0)], GEO, p).advice[0]
+    assert adv.leader_id is None
+    assert adv.accel_mps2 == pytest.approx(p.idm.a_max_mps2 * (1 - (15.0 / V_MAX) ** 4))
 
 
 def test_gap_mode_never_chooses_a_gap_too_short():

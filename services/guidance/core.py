@@ -105,7 +105,7 @@ class GuidanceParams:
     max_speed_diff_mps: float
     gap_horizon_s: float
     gap_candidates: int
-    advise_in_r3: bool = True
+    advise_in_r3: str = "mode"  # mode | always | never
 
     @staticmethod
     def from_config(params: Mapping[str, Any], mainline_speed_limit_mps: float) -> GuidanceParams:
@@ -307,11 +307,31 @@ def _slots(x_virtual: float, v: float, length_m: float, lane: Sequence[_Placed],
     return out
 
 
-def _slot_accel(x_virtual: float, v: float, slot: _Slot, p: GuidanceParams) -> float:
-    """Track the slot: a critically damped pull onto its centre and speed, bounded by the IDM
-    limits (never above the free-road term, never below -b_n)."""
-    k_pos, k_speed = 0.0625, 0.5  # s^-2, s^-1: natural frequency 0.25 rad/s, damping 1
-    a = k_pos * (slot.centre_m - x_virtual) + k_speed * (slot.speed_mps - v)
+def _slot_cost(slot: _Slot) -> float:
+    """Metres of correction away from the natural profile needed to reach the slot. A slot the
+    ego would pass (offset > 0) costs that much slowing; one it would fall behind (offset < 0)
+    costs twice as much, since the natural profile already accelerates at a_m and catching up
+    needs more than that (measured: twice beats once at 400 veh/h, docs/GUIDANCE.md)."""
+    return slot.offset_m if slot.offset_m >= 0 else -2.0 * slot.offset_m
+
+
+def _time_to_align_s(station: float, v: float, geo_r3_m: float) -> float:
+    """Time until the ego reaches the alignment point, a quarter into R3 (at least 1 s)."""
+    return max(1.0, (0.25 * geo_r3_m - station) / max(v, 1.0))
+
+
+def _slot_accel(x_virtual: float, station: float, v: float, slot: _Slot, p: GuidanceParams,
+                r3_length_m: float) -> float:
+    """Reach the slot: accelerate as a free driver towards the gap's speed (the natural
+    profile) plus the constant correction that cancels the predicted offset by the time the
+    ego is a quarter into R3; within [-b_n, free-road IDM]."""
+    v_target = min(slot.speed_mps, p.idm.v_max_mps)
+    if v < v_target:
+        a_nat = p.idm.a_max_mps2 * (1.0 - (v / v_target) ** p.idm.delta)
+    else:
+        a_nat = -min(p.idm.b_comf_mps2, v - v_target)
+    horizon = _time_to_align_s(station, v, r3_length_m)
+    a = a_nat - 2.0 * slot.offset_m / horizon ** 2
     free = p.idm.a_max_mps2 * (1.0 - (max(v, 0.0) / p.idm.v_max_mps) ** p.idm.delta)
     return min(max(a, -p.idm.b_comf_mps2), free)
 
@@ -344,7 +364,9 @@ def advise(snapshot: Sequence[VehicleState], geo: Geometry, p: GuidanceParams,
     ineligible_r3 = [x for x in seg[Part.R3] if x.v.vehicle_id not in eligible]
     # Task 3: the on-ramp target: leading ineligible R3 vehicle, else leading R2 vehicle.
     # Only equipped vehicles can receive advice, so the target is chosen among them.
-    r3_candidates = ineligible_r3 if p.advise_in_r3 else []
+    r3_advised = (p.advise_in_r3 == "always"
+                  or (p.advise_in_r3 == "mode" and p.mode in ("paper", "all")))
+    r3_candidates = ineligible_r3 if r3_advised else []
     candidates = [x for x in r3_candidates + in_window if x.v.equipped]
     target = candidates[0] if candidates else None
     guided = candidates if p.mode in ("all", "gap") else candidates[:1]
@@ -380,14 +402,14 @@ def advise(snapshot: Sequence[VehicleState], geo: Geometry, p: GuidanceParams,
                                                 f"{where}: no gap long enough: follow nearest"))
                 chosen[g.v.vehicle_id] = None
                 continue
-            best = min(slots, key=lambda sl: abs(sl.offset_m))
+            best = min(slots, key=_slot_cost)
             prev = memory.get(g.v.vehicle_id, "")
             kept = [sl for sl in slots if (sl.front.v.vehicle_id if sl.front else None) == prev]
-            if kept and abs(kept[0].offset_m) < abs(best.offset_m) + 15.0:
+            if kept and _slot_cost(kept[0]) < _slot_cost(best) + 15.0:
                 best = kept[0]
             front_id = best.front.v.vehicle_id if best.front else None
             chosen[g.v.vehicle_id] = front_id
-            a = _slot_accel(x_v, g.v.speed_mps, best, p)
+            a = _slot_accel(x_v, g.station, g.v.speed_mps, best, p, geo.r3_length_m)
             speed = min(max(g.v.speed_mps + a * p.cycle_s, 0.0), p.idm.v_max_mps)
             claimed.append(_Placed(g.v, best.centre_m))
             advice.append(Advice(g.v.vehicle_id, a, speed, front_id,
