@@ -129,3 +129,25 @@ def test_same_seed_same_result_and_arms_share_the_vehicle_set():
     assert b1.fuel_g == pytest.approx(b2.fuel_g)
     assert (b1.set_size, b1.set_ramp) == (g1.set_size, g1.set_ramp)
     assert b1.advice_count == 0 and g1.advice_count > 0
+
+
+@pytest.mark.slow
+def test_guided_arm_saves_fuel_where_the_baseline_ramp_starts_to_congest():
+    """Default mode, full default horizon, the congestion onset of the calibrated baseline
+    (300 and 400 veh/h at 2000 veh/h/lane, docs/EVALUATION.md), seeds 1-10 of each: in total the
+    guided arm uses less fuel, for the fleet and for the ramp vehicles, with no collision.
+    (A single setting over 10 seeds is not enough: the 100-seed spread is wide.)"""
+    from sim.compare import run_pairs, workers_default
+
+    pairs = []
+    tasks = [(rv, config.load(overrides=[f"sim.ramp_vph={rv}"]), seed)
+             for rv in (300, 400) for seed in range(1, 11)]
+    run_pairs(tasks, workers_default(), lambda _k, _s, b, g: pairs.append((b, g)),
+              progress=False)
+    base = sum(b["fuel_g"] for b, _ in pairs)
+    guided = sum(g["fuel_g"] for _, g in pairs)
+    base_ramp = sum(b["fuel_g_ramp"] for b, _ in pairs)
+    guided_ramp = sum(g["fuel_g_ramp"] for _, g in pairs)
+    assert guided < base
+    assert guided_ramp < base_ramp
+    assert sum(g["collisions"] for _, g in pairs) == 0
