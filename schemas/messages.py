@@ -38,6 +38,7 @@ __all__ = [
     "AdviceMsg",
     "CameraFrameMeta",
     "CameraTracks",
+    "Control",
     "Detection",
     "Detections",
     "Guidance",
@@ -226,7 +227,7 @@ class AdviceMsg(Item, kw_only=True, frozen=True):
     accel_mps2: Finite
     speed_mps: NonNegative
     leader_id: str | None
-    gap_m: NonNegative | None
+    gap_m: Finite | None  # negative: the virtual vehicle overlaps its leader
     state: Name
     reason: str
     valid_until_ns: Count
@@ -273,6 +274,18 @@ class Heartbeat(Message, kw_only=True, frozen=True):
     counters: dict[str, int]
 
 
+class Control(Message, kw_only=True, frozen=True):
+    """A command to the instances of one service. command 'swap': an operator asks the primary
+    to hand over to a standby; 'handover': the primary announces that from cycle at_cycle on,
+    to_instance publishes and it does not (both compute the same cycles from the same inputs)."""
+
+    service: Name
+    command: Literal["swap", "handover"]
+    from_instance: str = ""
+    to_instance: str = ""
+    at_cycle: Count = 0
+
+
 class SimClock(Message, kw_only=True, frozen=True):
     """Simulation time published by the SUMO bridge, so services driven by SUMO can run on
     simulated rather than wall-clock time. real_time_factor: simulated s per wall-clock s."""
@@ -290,6 +303,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     ObuInstruction,
     Heartbeat,
     SimClock,
+    Control,
 )
 
 # ---------------------------------------------------------------------------------------------

@@ -71,6 +71,8 @@ TOPICS: dict[str, Topic] = _topics(
           10.0, True, "the instruction the RSU gateway sends one vehicle"),
     Topic("sim.clock", PREFIX + "/{site}/sim/clock", m.SimClock, 10.0, True,
           "simulation time, when the site is driven by SUMO"),
+    Topic("control", PREFIX + "/{site}/control/{service}", m.Control, None, True,
+          "operator and handover commands to the instances of one service"),
     Topic("health", PREFIX + "/{site}/health/{service}/{instance}", m.Heartbeat, 1.0, True,
           "heartbeats of one service instance"),
 )

@@ -160,6 +160,18 @@ def _snapshot(results: dict[str, dict[int, Any]], geo: Geometry,
     return out
 
 
+def sumo_command(cfg: Config, prep: _Prepared, seed: int) -> list[str]:
+    """The SUMO command line of one arm (shared with the digital twin)."""
+    p = cfg.params
+    t_max = p["sim.warmup_s"] + p["sim.window_s"] + p["sim.drain_max_s"]
+    return [_sumo_binary(), "-n", str(prep.net), "-r", str(prep.routes),
+            "--step-length", str(p["sim.step_s"]), "--seed", str(seed), "--no-step-log", "true",
+            "--no-warnings", "true", "--collision.action", "warn",
+            "--collision.check-junctions", "true", "--collision.mingap-factor", "0",
+            "--time-to-teleport", "300", "--max-depart-delay", "-1",
+            "--end", str(t_max + 1)]
+
+
 def run_arm(cfg: Config, seed: int, guided: bool, *, prepared: _Prepared | None = None,
             backend: str = "libsumo", workdir: Path | None = None,
             trace: dict[str, list[tuple[float, float, float]]] | None = None) -> ArmResult:

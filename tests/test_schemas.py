@@ -66,6 +66,8 @@ SAMPLES: dict[type, m.Message] = {
                              role="primary", healthy=True,
                              counters={"published": 10, "decode_errors": 0}),
     m.SimClock: m.SimClock(**HEADER, sim_time_s=12.5, real_time_factor=1.0),
+    m.Control: m.Control(**HEADER, service="guidance", command="handover", from_instance="a",
+                         to_instance="b", at_cycle=12),
 }
 
 
@@ -371,6 +373,7 @@ def test_required_topics_exist():
         "obu.instruction": "rampguide/{site}/obu/{vehicle}/instruction",
         "sim.clock": "rampguide/{site}/sim/clock",
         "health": "rampguide/{site}/health/{service}/{instance}",
+        "control": "rampguide/{site}/control/{service}",
         "alive": "rampguide/{site}/alive/{service}/{instance}",
     }
     assert {n: t.pattern for n, t in ALL_TOPICS.items()} == expected

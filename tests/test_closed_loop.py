@@ -1,0 +1,85 @@
+"""The closed loop as real processes over a real Zenoh session on loopback: twin -> trajectories
+-> guidance (process) -> guidance -> rsu_gateway (process) -> OBU instructions -> twin."""
+
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+
+import pytest
+
+from rampguide import bus as busmod
+from rampguide import config
+from sim.runner import run_arm
+from sim.twin import run_twin
+
+pytestmark = pytest.mark.sumo
+
+SHORT = ["sim.warmup_s=30", "sim.window_s=60", "sim.drain_max_s=200", "sim.ramp_vph=500"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def service(module: str, hub: int, *args: str) -> subprocess.Popen:
+    port = free_port()
+    cmd = [sys.executable, "-m", module, "--listen", f"tcp/127.0.0.1:{port}",
+           "--connect", f"tcp/127.0.0.1:{hub}", *args]
+    return subprocess.Popen(cmd, cwd=config.ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+@contextmanager
+def processes(*procs: subprocess.Popen):
+    try:
+        yield procs
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def wait_for(pred, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return pred()
+
+
+def test_closed_loop_over_the_bus_equals_the_in_process_evaluation():
+    hub = free_port()
+    sets = [a for s in SHORT for a in ("--set", s)]
+    bus = busmod.Bus.open(busmod.loopback_config(hub), "twin", "test",
+                          config.load().site.name, heartbeat_period_s=None)
+    try:
+        with processes(service("services.guidance.main", hub, *sets),
+                       service("services.rsu_gateway.main", hub, *sets)):
+            assert wait_for(lambda: {("guidance", "a"), ("rsu_gateway", "1")}
+                            <= set(bus.alive(timeout_s=0.3)), 20), "services did not come up"
+            cfg = config.load(overrides=SHORT)
+            res = run_twin(cfg, 3, bus, lockstep=True, wait_s=3.0)
+    finally:
+        bus.close()
+    ref = run_arm(cfg, 3, True)
+    assert res["missed_cycles"] == 0
+    assert res["collisions"] == 0
+    assert res["advised_vehicles"] > 3 and res["advice_count"] > 20
+    # Lockstep: advice takes effect in the same step as in-process, so the runs are identical.
+    assert res["advice_count"] == ref.advice_count
+    assert res["fuel_g"] == pytest.approx(ref.fuel_g, rel=1e-9)
+    assert res["hard_brakes"] == ref.hard_brakes

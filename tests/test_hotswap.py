@@ -1,0 +1,137 @@
+"""Hot-swap of the guidance service, as real processes on loopback: a planned swap misses no
+cycle and doubles none; a kill -9 of the primary is covered within a second; a hung primary
+(SIGSTOP) is replaced and steps down when it comes back."""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+
+import pytest
+
+from rampguide import bus as busmod
+from rampguide import config
+from schemas.messages import Guidance, Trajectories, Trajectory
+from tests.test_closed_loop import free_port, processes, service, wait_for
+
+CYCLE_S = 0.2
+SETS = ["--set", f"guidance.cycle_s={CYCLE_S}"]
+SITE = config.load().site
+
+
+class Feeder:
+    """Publishes a small scene every cycle and records every Guidance (cycle -> sources)."""
+
+    def __init__(self, hub: int) -> None:
+        self.bus = busmod.Bus.open(busmod.loopback_config(hub), "twin", "feeder", SITE.name,
+                                   heartbeat_period_s=None)
+        self.seen: dict[int, list[tuple[str, float]]] = {}
+        self.lock = threading.Lock()
+        self.bus.subscribe("guidance", self.on_guidance)
+        self.stop = threading.Event()
+        self.cycle_ns = int(CYCLE_S * 1e9)
+        self.thread = threading.Thread(target=self.run, daemon=True)
+
+    def on_guidance(self, g: Guidance, _key: str) -> None:
+        with self.lock:
+            self.seen.setdefault(g.cycle, []).append((g.source, time.monotonic()))
+
+    def run(self) -> None:
+        base = time.time_ns() // self.cycle_ns * self.cycle_ns
+        k = 0
+        t0 = time.monotonic()
+        while not self.stop.is_set():
+            k += 1
+            traj = [Trajectory(vehicle_id="ramp1", part="r2", distance_m=(k % 20) * 4.0, lane=0,
+                               speed_mps=15.0, accel_mps2=0.0, length_m=5.0, equipped=True,
+                               pos_std_m=0.0, speed_std_mps=0.0),
+                    Trajectory(vehicle_id="main1", part="mainline",
+                               distance_m=SITE.upstream_length_m - 30 + (k % 20) * 4.0,
+                               lane=0, speed_mps=25.0, accel_mps2=0.0, length_m=5.0,
+                               equipped=False, pos_std_m=0.0, speed_std_mps=0.0)]
+            self.bus.publish("trajectories", Trajectories(t_ns=base + k * self.cycle_ns,
+                                                          site=SITE.name, trajectories=traj))
+            delay = t0 + k * CYCLE_S - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
+    def cycles(self) -> dict[int, list[str]]:
+        with self.lock:
+            return {c: [s for s, _ in v] for c, v in self.seen.items()}
+
+    def published_by(self, instance: str) -> int:
+        return sum(1 for v in self.cycles().values() for s in v if s == f"guidance/{instance}")
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(timeout=5)
+        self.bus.close()
+
+
+@pytest.fixture
+def hub():
+    port = free_port()
+    feeder = Feeder(port)
+    feeder.thread.start()
+    yield port, feeder
+    feeder.close()
+
+
+def _no_doubles(cycles: dict[int, list[str]]) -> None:
+    doubles = {c: s for c, s in cycles.items() if len(s) > 1}
+    assert not doubles, f"cycles advised twice: {doubles}"
+
+
+def test_planned_swap_misses_no_cycle_and_doubles_none(hub):
+    port, feeder = hub
+    a = service("services.guidance.main", port, *SETS, "--instance", "a")
+    with processes(a):
+        assert wait_for(lambda: feeder.published_by("a") >= 5, 20)
+        b = service("services.guidance.main", port, *SETS, "--instance", "b", "--take-over")
+        with processes(b):
+            assert wait_for(lambda: feeder.published_by("b") >= 10, 20), feeder.cycles()
+            cycles = feeder.cycles()
+    _no_doubles(cycles)
+    first_b = min(c for c, s in cycles.items() if s == ["guidance/b"])
+    span = range(min(cycles), max(cycles) + 1)
+    missing = [c for c in span if c not in cycles]
+    assert not missing, f"cycles missed around the swap at {first_b}: {missing}"
+    assert all(s == ["guidance/a"] for c, s in cycles.items() if c < first_b)
+    assert all(s == ["guidance/b"] for c, s in cycles.items() if c >= first_b)
+
+
+def test_kill_9_of_the_primary_is_covered_within_one_second(hub):
+    port, feeder = hub
+    a = service("services.guidance.main", port, *SETS, "--instance", "a")
+    b = service("services.guidance.main", port, *SETS, "--instance", "b", "--standby")
+    with processes(a, b):
+        assert wait_for(lambda: feeder.published_by("a") >= 5, 20)
+        assert feeder.published_by("b") == 0
+        a.send_signal(signal.SIGKILL)
+        t_kill = time.monotonic()
+        assert wait_for(lambda: feeder.published_by("b") >= 5, 20)
+    with feeder.lock:
+        last_a = max(t for v in feeder.seen.values() for s, t in v if s == "guidance/a")
+        first_b = min(t for v in feeder.seen.values() for s, t in v if s == "guidance/b")
+    _no_doubles(feeder.cycles())
+    assert first_b - t_kill < 1.0
+    assert first_b - last_a < 1.0 + CYCLE_S
+
+
+def test_hung_primary_is_replaced_and_steps_down_when_it_returns(hub):
+    port, feeder = hub
+    a = service("services.guidance.main", port, *SETS, "--instance", "a")
+    b = service("services.guidance.main", port, *SETS, "--instance", "b", "--standby")
+    with processes(a, b):
+        assert wait_for(lambda: feeder.published_by("a") >= 5, 20)
+        a.send_signal(signal.SIGSTOP)
+        try:
+            assert wait_for(lambda: feeder.published_by("b") >= 5, 20), feeder.cycles()
+        finally:
+            a.send_signal(signal.SIGCONT)
+        n_a = feeder.published_by("a")
+        n_b = feeder.published_by("b")
+        assert wait_for(lambda: feeder.published_by("b") >= n_b + 10, 20)
+        assert feeder.published_by("a") == n_a  # a came back as a standby
+    _no_doubles(feeder.cycles())
