@@ -73,6 +73,9 @@ __all__ = [
     "zenoh_config",
 ]
 
+_BLOCK = zenoh.CongestionControl.BLOCK
+_DROP = zenoh.CongestionControl.DROP
+
 RENDEZVOUS_PORT = 7450
 DEFAULT_RENDEZVOUS = f"tcp/127.0.0.1:{RENDEZVOUS_PORT}"
 ANY_LOOPBACK_PORT = "tcp/127.0.0.1:0"
@@ -356,13 +359,17 @@ class Bus:
         return topic
 
     def publish(self, topic_name: str, msg: M, *, keep_header: bool = False,
-                **fields: str) -> M:
+                block: bool | None = None, **fields: str) -> M:
         """Publish msg on the topic's key for these fields (site defaults to the bus's site) and
         return the message as sent.
 
         The bus sets seq (per key, from 1), source and, if 0, t_ns. keep_header=True sends the
         header unchanged: for replaying a recording, where the original stamps must survive.
-        An invalid message raises SchemaError here, in the producer, not at the consumers."""
+        An invalid message raises SchemaError here, in the producer, not at the consumers.
+
+        block: under back-pressure, wait (True) rather than drop (False). By default only the
+        camera topics may drop (a late frame is worthless); trajectories, guidance and
+        instructions are few and must all arrive."""
         if self._closed:
             raise RuntimeError(f"bus {self.source} is closed")
         topic = self._data_topic(topic_name)
@@ -377,7 +384,10 @@ class Bus:
                 msg = msgspec.structs.replace(msg, seq=seq, source=self.source,
                                               t_ns=msg.t_ns or time.time_ns())
             data = messages.encode(msg)
-            self.session.put(key_expr, data, encoding=_ENCODING)
+            if block is None:
+                block = not topic_name.startswith("cam.")
+            self.session.put(key_expr, data, encoding=_ENCODING,
+                             congestion_control=_BLOCK if block else _DROP)
             if not keep_header:
                 self._seq[key_expr] = seq
         self._count("published", topic_name)

@@ -149,10 +149,63 @@ def cmd_site_check(args: argparse.Namespace) -> int:
     return 0
 
 
+# Subcommands that are whole programs with options of their own: `rampguide NAME ...` runs
+# MODULE.main(argv) with the rest of the command line.
+PROGRAMS: dict[str, tuple[str, str]] = {
+    "twin": ("sim.twin", "the SUMO digital twin on the bus"),
+    "guidance": ("services.guidance.main", "the guidance service (--standby, --take-over)"),
+    "rsu-gateway": ("services.rsu_gateway.main", "the RSU gateway service"),
+    "router": ("rampguide.router", "a Zenoh router, for deployments over several hosts"),
+    "record": ("services.recorder.main", "the MCAP recorder"),
+    "replay": ("services.recorder.replay", "publish MCAP logs into the bus"),
+    "log": ("services.recorder.logtools", "MCAP logs: info FILE, salvage SRC DST"),
+}
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from rampguide.supervisor import main_validate
+
+    return main_validate(args.file, check_modules=args.check_modules)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from rampguide.supervisor import main_run
+
+    return main_run(args.file, args.log_dir, check_modules=True)
+
+
+def cmd_swap(args: argparse.Namespace) -> int:
+    """Ask the primary instance of a service to hand over to a standby."""
+    import time
+
+    from rampguide import bus as busmod
+    from schemas.messages import Control
+
+    cfg = config.load(args.site, None, [])
+    bus = busmod.Bus.open(busmod.zenoh_config(args), "operator", "swap", cfg.site.name,
+                          heartbeat_period_s=None)
+    try:
+        alive = [i for s, i in bus.alive(timeout_s=1.0, service=args.service)]
+        if len(alive) < 2:
+            print(f"rampguide: error: swap {args.service}: {len(alive)} instance(s) alive "
+                  f"({', '.join(alive) or 'none'}); a swap needs a primary and a standby",
+                  file=sys.stderr)
+            return 2
+        bus.publish("control", Control(service=args.service, command="swap",
+                                       to_instance=args.to or ""), service=args.service)
+        time.sleep(0.3)  # let the message leave before the session closes
+        print(f"asked {args.service} to hand over (instances alive: {', '.join(alive)})")
+    finally:
+        bus.close()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rampguide",
-        description="Roadside speed guidance for on-ramp merging (Ji et al.) and its evaluation.")
+        description="Roadside speed guidance for on-ramp merging (Ji et al.) and its evaluation.",
+        epilog="programs with options of their own (rampguide NAME --help): "
+               + "; ".join(f"{n}: {d}" for n, (_, d) in PROGRAMS.items()))
     sub = parser.add_subparsers(dest="command", required=True)
 
     demo = sub.add_parser("demo", help="quick baseline-against-guided comparison on the default "
@@ -196,6 +249,27 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--out", type=Path, default=None, help="also write the table here")
     cal.set_defaults(func=cmd_calibrate)
 
+    val = sub.add_parser("validate", help="check a deploy file against the topic registry")
+    val.add_argument("file", type=Path)
+    val.add_argument("--check-modules", action="store_true",
+                     help="also check that every process's module exists")
+    val.set_defaults(func=cmd_validate)
+
+    run = sub.add_parser("run", help="start and supervise the processes of a deploy file")
+    run.add_argument("file", type=Path, nargs="?", default=config.ROOT / "deploy" /
+                     "dataflow.toml")
+    run.add_argument("--log-dir", type=Path, default=None)
+    run.set_defaults(func=cmd_run)
+
+    from rampguide import bus as busmod
+
+    swap = sub.add_parser("swap", help="hot-swap: ask a service's primary to hand over")
+    swap.add_argument("service", choices=("guidance",))
+    swap.add_argument("--to", default=None, help="the standby instance to hand over to")
+    swap.add_argument("--site", type=Path, default=None)
+    busmod.add_zenoh_args(swap)
+    swap.set_defaults(func=cmd_swap)
+
     site = sub.add_parser("site", help="site files").add_subparsers(dest="site_command",
                                                                     required=True)
     chk = site.add_parser("check", help="validate a site file and print what it describes")
@@ -207,6 +281,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in PROGRAMS:
+        import importlib
+
+        module = importlib.import_module(PROGRAMS[argv[0]][0])
+        return int(module.main(argv[1:]) or 0)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -83,3 +83,48 @@ def test_closed_loop_over_the_bus_equals_the_in_process_evaluation():
     assert res["advice_count"] == ref.advice_count
     assert res["fuel_g"] == pytest.approx(ref.fuel_g, rel=1e-9)
     assert res["hard_brakes"] == ref.hard_brakes
+
+
+def test_services_count_and_drop_malformed_messages_and_keep_serving():
+    """Garbage, truncated and wrong-schema payloads on every key the services subscribe to are
+    counted (their heartbeats say so) and dropped; the loop still runs identically."""
+    import zenoh
+
+    from schemas import topics
+    from schemas.messages import Heartbeat, SimClock, encode
+
+    hub = free_port()
+    sets = [a for s in SHORT for a in ("--set", s)]
+    site = config.load().site.name
+    bus = busmod.Bus.open(busmod.loopback_config(hub), "twin", "test", site,
+                          heartbeat_period_s=None)
+    beats: dict[str, Heartbeat] = {}
+    bus.subscribe("health", lambda m, _k: beats.__setitem__(m.service, m), service=None,
+                  instance=None)
+    bad_payloads = [b"\xff\x00garbage", encode(SimClock(sim_time_s=1.0, real_time_factor=1.0)),
+                    b"\x81\xa4site", b""]
+    keys = [topics.key("trajectories", site=site), topics.key("guidance", site=site),
+            topics.key("control", site=site, service="guidance")]
+    try:
+        with processes(service("services.guidance.main", hub, *sets),
+                       service("services.rsu_gateway.main", hub, *sets)):
+            assert wait_for(lambda: {("guidance", "a"), ("rsu_gateway", "1")}
+                            <= set(bus.alive(timeout_s=0.3)), 20)
+            for k in keys:
+                for payload in bad_payloads:
+                    bus.session.put(k, zenoh.ZBytes(payload))
+            cfg = config.load(overrides=SHORT)
+            res = run_twin(cfg, 3, bus, lockstep=True, wait_s=3.0)
+            assert wait_for(lambda: beats.get("guidance") is not None
+                            and beats["guidance"].counters.get("decode_errors", 0) >= 12
+                            and beats.get("rsu_gateway") is not None
+                            and beats["rsu_gateway"].counters.get("decode_errors", 0) >= 4, 10)
+    finally:
+        bus.close()
+    ref = run_arm(cfg, 3, True)
+    g = beats["guidance"].counters
+    assert g["decode_errors.trajectories"] >= 4 and g["decode_errors.guidance"] >= 4
+    assert g["decode_errors.control"] >= 4
+    assert beats["rsu_gateway"].counters["decode_errors.guidance"] >= 4
+    assert res["missed_cycles"] == 0
+    assert res["fuel_g"] == pytest.approx(ref.fuel_g, rel=1e-9)
