@@ -133,7 +133,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from sim.demo import run_demo
 
     cfg = _load(args)
-    return run_demo(cfg, seeds=args.seeds, out_dir=args.out, workers=args.workers)
+    return run_demo(cfg, seeds=args.seeds, out_dir=args.out, workers=args.workers,
+                    closed_loop=not args.no_loop)
 
 
 def cmd_site_check(args: argparse.Namespace) -> int:
@@ -208,12 +209,15 @@ def build_parser() -> argparse.ArgumentParser:
                + "; ".join(f"{n}: {d}" for n, (_, d) in PROGRAMS.items()))
     sub = parser.add_subparsers(dest="command", required=True)
 
-    demo = sub.add_parser("demo", help="quick baseline-against-guided comparison on the default "
-                                       "site: prints the summary and writes plots")
+    demo = sub.add_parser("demo", help="the closed loop on this machine (deploy/dataflow.toml) "
+                                       "and a baseline-against-guided comparison over a few "
+                                       "seeds: prints summaries and writes plots")
     _config_args(demo)
     demo.add_argument("--seeds", type=int, default=6)
     demo.add_argument("--out", type=Path, default=Path("out") / "demo")
     demo.add_argument("--workers", type=int, default=None)
+    demo.add_argument("--no-loop", action="store_true",
+                      help="skip the closed loop over the bus (part 1)")
     demo.set_defaults(func=cmd_demo)
 
     sim = sub.add_parser("sim", help="SUMO evaluation").add_subparsers(dest="sim_command",

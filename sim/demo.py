@@ -28,10 +28,18 @@ def station(cfg: Config, road: str, pos: float) -> float | None:
     return None
 
 
-def run_demo(cfg: Config, seeds: int, out_dir: Path, workers: int | None) -> int:
+def run_demo(cfg: Config, seeds: int, out_dir: Path, workers: int | None,
+             closed_loop: bool = True) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "config.toml").write_text(cfg.to_toml())
-    print(f"rampguide demo: {seeds} seeds of baseline against guided merging in SUMO "
+    if closed_loop:
+        from sim.demo_loop import report_closed_loop, run_closed_loop
+
+        res = run_closed_loop(out_dir)
+        if res is None:
+            return 1
+        report_closed_loop(res, config_for_loop())
+    print(f"Part 2: {seeds} seeds of baseline against guided merging in SUMO, in-process "
           f"(writes {out_dir}/)", flush=True)
     pairs: list[tuple[dict[str, Any], dict[str, Any]]] = []
     tasks = [("demo", cfg, seed) for seed in range(1, seeds + 1)]
@@ -50,6 +58,13 @@ def run_demo(cfg: Config, seeds: int, out_dir: Path, workers: int | None) -> int
     print(f"\nplot: {path}  (left: fuel per vehicle by seed; right: speed of ramp vehicles "
           "against distance to the gore, seed 1)")
     return 0
+
+
+def config_for_loop() -> Config:
+    """The configuration the deploy file's processes run with: the default files."""
+    from rampguide import config as cfgmod
+
+    return cfgmod.load()
 
 
 def _plot(cfg: Config, pairs: list[tuple[dict[str, Any], dict[str, Any]]],

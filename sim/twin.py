@@ -178,6 +178,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speed-noise-mps", type=float, default=0.0)
     ap.add_argument("--dropout", type=float, default=0.0)
     ap.add_argument("--report", type=Path, default=None, help="write the arm's result (JSON)")
+    ap.add_argument("--wait-for", default="",
+                    help="comma-separated services whose instances must be alive before the "
+                         "simulation starts (e.g. guidance,rsu_gateway,recorder)")
+    ap.add_argument("--wait-for-s", type=float, default=30.0)
     busmod.add_zenoh_args(ap)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
@@ -191,6 +195,17 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     bus = busmod.Bus.open(busmod.zenoh_config(args), "twin", args.instance, cfg.site.name)
     try:
+        wanted = {w.strip() for w in args.wait_for.split(",") if w.strip()}
+        deadline = time.monotonic() + args.wait_for_s
+        while wanted and not stop.is_set():
+            missing = wanted - {svc for svc, _ in bus.alive(timeout_s=0.5)}
+            if not missing:
+                break
+            if time.monotonic() > deadline:
+                log.error("services not alive after %.0f s: %s; starting anyway",
+                          args.wait_for_s, ", ".join(sorted(missing)))
+                break
+            time.sleep(0.2)
         log.info("twin seed %d on site %s: %s", args.seed, cfg.site.name,
                  "lockstep" if args.lockstep else f"real-time factor {args.real_time_factor}")
         res = run_twin(cfg, args.seed, bus, lockstep=args.lockstep, wait_s=args.wait_s,

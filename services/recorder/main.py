@@ -137,13 +137,12 @@ class Recorder:
                     topics.wildcard(name, site=self.bus.site), self._on_sample))
 
     def stop(self, timeout_s: float = 10.0) -> None:
-        """End the subscriptions, write what is queued, finish the open file."""
+        """Write what is queued, finish the open file, then end the subscriptions.
+
+        The file comes first: at shutdown every peer leaves at once and undeclaring can wait on
+        them for seconds, longer than a supervisor's grace period; a file finished first is
+        safe whatever happens after. Samples that arrive once stopping has begun are dropped."""
         subs, self._subscribers = self._subscribers, []
-        for sub in subs:
-            try:
-                sub.undeclare()
-            except zenoh.ZError:
-                pass  # the session is already closed
         self._stopping.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
@@ -155,6 +154,11 @@ class Recorder:
                 self.writer.close()
             except OSError as e:
                 _log.error("could not finish %s: %s", self.writer.current_path, e)
+        for sub in subs:
+            try:
+                sub.undeclare()
+            except zenoh.ZError:
+                pass  # the session is already closed
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # A Zenoh thread: queue and return, never raise.
@@ -171,7 +175,14 @@ class Recorder:
     def _run(self) -> None:
         last_tick = self._clock()
         tick_ns = int(self._tick_s * 1e9)
+        drain: int | None = None  # once stopping: how many queued samples are still written
         while True:
+            if drain is None and self._stopping.is_set():
+                drain = self._queue.qsize()
+            if drain is not None:
+                if drain <= 0:
+                    return
+                drain -= 1
             try:
                 item: tuple[str, bytes, int] | None = self._queue.get(timeout=self._tick_s)
             except queue.Empty:

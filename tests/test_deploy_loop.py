@@ -1,0 +1,159 @@
+"""The closed loop started from the deploy file by the supervisor, as real processes over a real
+Zenoh session on loopback; its MCAP recording then replays into a fresh guidance instance, which
+must give the recorded advice (openpilot-style process replay)."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from rampguide import bus as busmod
+from rampguide import config
+from schemas import topics
+from schemas.messages import Guidance, decode
+from services.recorder.replay import replay
+from sim.runner import run_arm
+from tests.test_closed_loop import free_port, processes, service, wait_for
+
+pytestmark = [pytest.mark.sumo, pytest.mark.slow]
+
+SHORT = ["sim.warmup_s=30", "sim.window_s=60", "sim.drain_max_s=200", "sim.ramp_vph=500"]
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(v)
+
+
+def _write_dataflow(flow: dict, path: Path) -> None:
+    lines = []
+    for k, v in flow.items():
+        if not isinstance(v, dict | list) or (isinstance(v, list) and not v
+                                              or isinstance(v, list)
+                                              and not isinstance(v[0], dict)):
+            lines.append(f"{k} = {_toml_value(v)}")
+    for k, v in flow.items():
+        if isinstance(v, dict):
+            lines.append(f"[{k}]")
+            for kk, vv in v.items():
+                if isinstance(vv, dict):
+                    continue
+                lines.append(f"{kk} = {_toml_value(vv)}")
+            for kk, vv in v.items():
+                if isinstance(vv, dict):
+                    lines.append(f"[{k}.{kk}]")
+                    lines += [f"{a} = {_toml_value(b)}" for a, b in vv.items()]
+    for proc in flow["process"]:
+        lines.append("[[process]]")
+        lines += [f"{a} = {_toml_value(b)}" for a, b in proc.items() if not isinstance(b, dict)]
+        for a, b in proc.items():
+            if isinstance(b, dict):
+                lines.append(f"[process.{a}]")
+                lines += [f"{x} = {_toml_value(y)}" for x, y in b.items()]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _recorded(path: Path, topic_name: str) -> list:
+    topic = topics.TOPICS[topic_name]
+    out = []
+    with open(path, "rb") as fh:
+        for _schema, channel, message in make_reader(fh).iter_messages():
+            hit = topics.match(channel.topic)
+            if hit is not None and hit[0].name == topic_name:
+                out.append(decode(message.data, topic.type))
+    return out
+
+
+def test_deploy_file_closed_loop_then_recorded_advice_replays_identically(tmp_path):
+    flow = tomllib.loads((config.ROOT / "deploy" / "dataflow.toml").read_text())
+    flow["workdir"] = str(config.ROOT)
+    hub = free_port()
+    report = tmp_path / "twin.json"
+    rec_dir = tmp_path / "rec"
+    sets = [a for s in SHORT for a in ("--set", s)]
+    for proc in flow["process"]:
+        proc["zenoh"] = {"listen": [f"tcp/127.0.0.1:{free_port()}"],
+                         "connect": [f"tcp/127.0.0.1:{hub}"]}
+        if proc["name"] == "recorder":
+            proc["args"] = ["--site", "{site}", "--out", str(rec_dir), "--no-fsync"]
+        else:
+            proc["args"] = list(proc.get("args", [])) + sets
+        if proc["name"] == "twin":
+            proc["args"] += ["--report", str(report)]
+            proc["restart"] = "never"
+    flow_path = tmp_path / "flow.toml"
+    _write_dataflow(flow, flow_path)
+
+    site = config.load().site.name
+    watcher = busmod.Bus.open(busmod.loopback_config(hub), "test", "watch", site,
+                              heartbeat_period_s=None)
+    seen_instr = []
+    watcher.subscribe("obu.instruction", lambda m, _k: seen_instr.append(m), vehicle=None)
+    sup = subprocess.Popen([sys.executable, "-m", "rampguide.cli", "run", str(flow_path),
+                            "--log-dir", str(tmp_path / "logs")], cwd=config.ROOT,
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert wait_for(report.exists, 180), "the twin did not finish"
+        time.sleep(1.5)  # let the recorder take the last cycles
+    finally:
+        sup.send_signal(signal.SIGINT)
+        out, _ = sup.communicate(timeout=60)
+        watcher.close()
+    assert sup.returncode == 0, out
+
+    import json
+
+    res = json.loads(report.read_text())
+    ref = run_arm(config.load(overrides=SHORT), 1, True)
+    assert res["missed_cycles"] == 0 and res["collisions"] == 0
+    assert res["advised_vehicles"] > 3 and seen_instr
+    assert res["fuel_g"] == pytest.approx(ref.fuel_g, rel=1e-9)  # the loop is the evaluation
+
+    logs = sorted(rec_dir.glob("*.mcap"))
+    assert logs, f"no recording in {rec_dir}"
+    recorded_guidance = [g for log in logs for g in _recorded(log, "guidance")
+                         if not g.inputs_stale]
+    recorded_traj = [t for log in logs for t in _recorded(log, "trajectories")]
+    assert len(recorded_guidance) > 100 and len(recorded_traj) >= len(recorded_guidance)
+
+    # Process replay: a fresh guidance instance fed the recorded trajectories.
+    hub2 = free_port()
+    bus = busmod.Bus.open(busmod.loopback_config(hub2), "replay", "test", site,
+                          heartbeat_period_s=None)
+    got: list[Guidance] = []
+    lock = threading.Lock()
+
+    def on_guidance(g: Guidance, _k: str) -> None:
+        with lock:
+            got.append(g)
+
+    bus.subscribe("guidance", on_guidance)
+    try:
+        with processes(service("services.guidance.main", hub2, *sets, "--instance", "fresh")):
+            assert wait_for(lambda: ("guidance", "fresh") in set(bus.alive(timeout_s=0.3)), 20)
+            counters = replay(logs, bus, rate=0, topics=["trajectories"])
+            assert counters["published"] == len(recorded_traj)
+            assert wait_for(lambda: len([g for g in got if not g.inputs_stale])
+                            >= len(recorded_guidance), 60)
+    finally:
+        bus.close()
+    fresh = {g.cycle: g for g in got if not g.inputs_stale}
+    for g in recorded_guidance:
+        f = fresh[g.cycle]
+        assert (f.t_ns, f.target_id) == (g.t_ns, g.target_id)
+        assert f.advice == g.advice, f"cycle {g.cycle} differs"
