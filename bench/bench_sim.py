@@ -65,15 +65,19 @@ def main() -> None:
     print(f"ratio libsumo/traci: runs per CPU-second x{cpu_ratio:.2f}, "
           f"vehicle-seconds per wall-second x{wall_ratio:.2f}")
     workers = workers_default()
-    total = 0.0
+    total = total_cpu = 0.0
     for name in ("fig9", "fig10"):
         sw = PRESETS[name]
         pairs = len(sw.values) * len(sw.series) * 100
         est = pairs * lib["pair_wall_s_median"] / workers / 60
+        est_cpu = 2 * pairs / lib["runs_per_cpu_s"] / workers / 60
         total += est
+        total_cpu += est_cpu
         print(f"projected {name}: {pairs} pairs at 100 seeds on {workers} workers: "
-              f"{est:.0f} min (from this setting's median pair; light points run faster)")
-    print(f"projected fig9 + fig10: {total:.0f} min (target: under 60)")
+              f"{est:.0f} min from wall time, {est_cpu:.0f} min from CPU time (this setting's "
+              "cost per pair; lighter points run faster)")
+    print(f"projected fig9 + fig10: {total:.0f} min from wall time, {total_cpu:.0f} min from "
+          "CPU time (the CPU figure holds on a quiet machine; target: under 60)")
 
 
 if __name__ == "__main__":

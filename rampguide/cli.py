@@ -156,6 +156,9 @@ PROGRAMS: dict[str, tuple[str, str]] = {
     "twin": ("sim.twin", "the SUMO digital twin on the bus"),
     "guidance": ("services.guidance.main", "the guidance service (--standby, --take-over)"),
     "rsu-gateway": ("services.rsu_gateway.main", "the RSU gateway service"),
+    "cameras": ("sim.cameras", "N twin camera sources publishing per-camera tracks"),
+    "denoise": ("services.denoise.main", "the fusion stage: per-camera tracks in, trajectories "
+                                         "out"),
     "router": ("rampguide.router", "a Zenoh router, for deployments over several hosts"),
     "record": ("services.recorder.main", "the MCAP recorder"),
     "replay": ("services.recorder.replay", "publish MCAP logs into the bus"),

@@ -108,6 +108,8 @@ def summarise(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[st
     out: dict[str, Any] = {
         "runs": len(pairs),
         "ramp_fuel_saving_median": _q(ramp_savings, 50),
+        "ramp_fuel_saving_p25": _q(ramp_savings, 25),
+        "ramp_fuel_saving_p75": _q(ramp_savings, 75),
         "mainline_fuel_saving_median": _q(main_savings, 50),
         "fuel_saving_median": _q(savings, 50),
         "fuel_saving_p25": _q(savings, 25),

@@ -201,29 +201,37 @@ def _write_outputs(sweep: Sweep, rows: list[dict[str, Any]],
 
 
 def plot_sweep(sweep: Sweep, rows: list[dict[str, Any]], path: Path) -> None:
+    """Fleet fuel saving (eq. 7, all vehicles of the set) and the ramp vehicles' own saving,
+    median and interquartile band over seeds, with the paper's reported values in words."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
-    for series in sweep.series:
-        pts = [r for r in rows if r["series"] == series.label]
-        x = [r["value"] for r in pts]
-        med = [100 * r["fuel_saving_median"] for r in pts]
-        lo = [100 * r["fuel_saving_p25"] for r in pts]
-        hi = [100 * r["fuel_saving_p75"] for r in pts]
-        (line,) = ax.plot(x, med, marker="o", label=f"{series.label} (median)")
-        ax.fill_between(x, lo, hi, alpha=0.2, color=line.get_color(),
-                        label=f"{series.label} (25-75%)")
-    ax.axhline(0, color="k", lw=0.8)
-    ax.set_xlabel(sweep.axis_label)
-    ax.set_ylabel("fuel saving, eq. 7 (%)")
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), dpi=110)
+    for ax, prefix, what in ((axes[0], "fuel_saving", "fleet (all vehicles of the set)"),
+                             (axes[1], "ramp_fuel_saving", "ramp vehicles only")):
+        for series in sweep.series:
+            pts = [r for r in rows if r["series"] == series.label]
+            x = [r["value"] for r in pts]
+            med = [100 * r[f"{prefix}_median"] for r in pts]
+            (line,) = ax.plot(x, med, marker="o", label=f"{series.label} (median)")
+            if f"{prefix}_p25" in pts[0]:
+                ax.fill_between(x, [100 * r[f"{prefix}_p25"] for r in pts],
+                                [100 * r[f"{prefix}_p75"] for r in pts], alpha=0.2,
+                                color=line.get_color(), label=f"{series.label} (25-75%)")
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_xlabel(sweep.axis_label)
+        ax.set_ylabel("fuel saving, eq. 7 (%)")
+        ax.set_title(what, fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
     n = rows[0]["runs"] if rows else 0
-    ax.set_title(f"{sweep.title}\n{n} seeds per point", fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
+    fig.suptitle(f"{sweep.title}; {n} seeds per point", fontsize=10)
+    if sweep.paper:
+        fig.text(0.01, 0.01, "the paper reports (text only): " + "; ".join(
+            f"{k}: {v}" for k, v in sweep.paper.items()), fontsize=7, wrap=True)
+    fig.tight_layout(rect=(0, 0.06 if sweep.paper else 0, 1, 1))
     fig.savefig(path)
     plt.close(fig)
 
@@ -236,15 +244,17 @@ def markdown_table(sweep: Sweep, rows: list[dict[str, Any]], seeds: int) -> str:
         out.append("The paper reports (text of section 4.2; its figures carry no numbers): ")
         out += [f"- {k}: {v}" for k, v in sweep.paper.items()]
         out.append("")
-    out.append(f"| series | {sweep.axis_label} | fuel saving median | IQR | baseline g/veh | "
+    out.append(f"| series | {sweep.axis_label} | fuel saving median | IQR | ramp vehicles' "
+               "saving | baseline g/veh | "
                "guided g/veh | ramp travel s (base / guided) | mainline time loss s "
                "(base / guided) | hard brakes (base / guided) | collisions (base / guided) | "
                "teleports (base / guided) |")
-    out.append("|---|---|---|---|---|---|---|---|---|---|---|")
+    out.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         out.append(
             f"| {r['series']} | {r['value']:g} | {100 * r['fuel_saving_median']:+.1f}% | "
             f"{100 * r['fuel_saving_p25']:+.1f}% .. {100 * r['fuel_saving_p75']:+.1f}% | "
+            f"{100 * r['ramp_fuel_saving_median']:+.1f}% | "
             f"{r['baseline_fuel_g_per_veh']:.1f} | {r['guided_fuel_g_per_veh']:.1f} | "
             f"{r['ramp_travel_time_s_baseline']:.1f} / {r['ramp_travel_time_s_guided']:.1f} | "
             f"{r['mainline_time_loss_s_baseline']:.2f} / {r['mainline_time_loss_s_guided']:.2f}"

@@ -51,6 +51,13 @@ def test_the_default_deploy_file_validates_clean():
     assert {e.name for e in twin.outputs} >= {"trajectories", "sim.clock", "health"}
 
 
+def test_the_camera_deploy_file_validates_clean_with_its_modules():
+    flow = dfmod.load(ROOT / "deploy" / "dataflow-cameras.toml")
+    assert dfmod.validate(flow, modules=True) == []
+    assert flow.process("denoise").command(flow.site)[:3] == [sys.executable, "-m",
+                                                              "services.denoise.main"]
+
+
 def test_the_default_site_matches_the_twins_site_file():
     # The twin publishes under the site file's name: the deploy file must say the same site.
     from rampguide import config

@@ -1,0 +1,317 @@
+"""Several cameras, one fused stream: the fusion core on synthetic traffic, then the twin cameras
+and the denoise service as real processes on loopback, checked against SUMO's ground truth."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+
+from rampguide import bus as busmod
+from rampguide import config
+from schemas.messages import CameraTracks, Track, Trajectories, encode
+from services.denoise.fusion import Fusion
+from services.guidance.core import Geometry, Part, VehicleState
+from sim.cameras import CameraSource, CameraView, default_views
+
+GEO = Geometry(800.0, 150.0, 100.0, 150.0, 100 / 3.6)
+T0 = 1_700_000_000_000_000_000
+
+
+def _ns(t_s: float) -> int:
+    return T0 + round(t_s * 1e9)
+
+
+def _mainline(vid: str, station: float, speed: float, lane: int = 0) -> VehicleState:
+    return VehicleState(vid, Part.MAINLINE, station + GEO.upstream_length_m, speed, 0.0, lane)
+
+
+def _station(t) -> float:
+    return GEO.station(VehicleState("", Part(t.part), t.distance_m, 0.0))
+
+
+def _run(sources, fusion, snapshots, dt):
+    """Feed every camera every frame; the fused snapshot after each frame."""
+    out = []
+    for k, snap in enumerate(snapshots):
+        t_ns = _ns(k * dt)
+        for src in sources:
+            fusion.on_tracks(CameraTracks(t_ns=t_ns, camera_id=src.view.camera_id,
+                                          frame_index=k, tracks=src.tracks(snap, k)))
+        traj = fusion.trajectories(t_ns, "test")
+        encode(traj)  # what the service would publish must pass the schema
+        out.append(traj)
+    return out
+
+
+def _two_cameras(noise: float = 0.0):
+    rng = np.random.default_rng(5)
+    return [CameraSource(CameraView("a", -300.0, -100.0), rng, noise, geo=GEO),
+            CameraSource(CameraView("b", -140.0, 100.0), rng, noise, geo=GEO)]
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.3])
+def test_one_vehicle_keeps_one_id_through_the_handover(noise):
+    fusion = Fusion(GEO, meas_std_m=max(noise, 0.1))
+    dt = 0.1
+    snaps = [[_mainline("sumo.7", -290.0 + 25.0 * k * dt, 25.0)] for k in range(int(15 / dt))]
+    out = _run(_two_cameras(noise), fusion, snaps, dt)
+    ids = {t.vehicle_id for m in out for t in m.trajectories}
+    assert ids == {"f1"}
+    assert all(len(m.trajectories) <= 1 for m in out)
+    assert fusion.counters.handovers == 1 and fusion.counters.new_vehicles == 1
+    # After two seconds of tracking the speed is right, in both fields of view and the overlap.
+    late = [m.trajectories[0] for m in out[20:] if m.trajectories]
+    assert len(late) > 100
+    err = np.array([abs(t.speed_mps - 25.0) for t in late])
+    overlap = np.array([abs(t.speed_mps - 25.0) for t in late if -140 <= _station(t) <= -100])
+    assert len(overlap) > 10
+    if noise == 0:
+        assert err.max() < 0.5 and overlap.max() < 0.5
+    else:  # 0.3 m of camera noise at 10 Hz: within 0.5 m/s but for the odd frame
+        assert np.sqrt(np.mean(err ** 2)) < 0.35 and np.mean(err < 0.5) > 0.85
+        assert np.sqrt(np.mean(overlap ** 2)) < 0.4
+    assert max(abs(t.accel_mps2) for t in late) < 1.5
+    assert all(t.pos_std_m > 0 and t.speed_std_mps > 0 and not t.equipped for t in late)
+
+
+def test_vehicles_side_by_side_stay_separate():
+    """Mainline lanes 0 and 1 and R3 beside lane 0, all at the same station and speed, plus a
+    queue 7 m apart: every vehicle keeps its own id through the handover."""
+    fusion = Fusion(GEO)
+    dt = 0.1
+    snaps = []
+    for k in range(int(12 / dt)):
+        s = -130.0 + 12.0 * k * dt
+        snap = [_mainline("m0", s, 12.0, 0), _mainline("m1", s, 12.0, 1)]
+        if s >= 0:
+            snap.append(VehicleState("r", Part.R3, s, 12.0))
+        elif s >= -100:
+            snap.append(VehicleState("r", Part.R2, s + 100.0, 12.0))
+        else:
+            snap.append(VehicleState("r", Part.R1, s + 250.0, 12.0))
+        snap += [_mainline(f"q{i}", s - 20.0 - 7.0 * i, 12.0, 0) for i in range(4)]
+        snaps.append(snap)
+    out = _run(_two_cameras(0.2), fusion, snaps, dt)
+    # The same seven ids from the first published frame to the last.
+    assert {len(m.trajectories) for m in out[2:]} == {7}
+    first = {t.vehicle_id for t in out[2].trajectories}
+    assert all({t.vehicle_id for t in m.trajectories} == first for m in out[2:])
+    assert fusion.counters.new_vehicles == 7 and fusion.counters.handovers == 7
+    # Each id stays on its own path.
+    paths = defaultdict(set)
+    for m in out[2:]:
+        for t in m.trajectories:
+            paths[t.vehicle_id].add("ramp" if t.part != "mainline" else f"lane{t.lane}")
+    assert all(len(p) == 1 for p in paths.values())
+    assert sorted(p.pop() for p in paths.values()).count("lane0") == 5
+
+
+def test_a_vehicle_lost_longer_than_lost_after_s_disappears():
+    fusion = Fusion(GEO, lost_after_s=2.0)
+    src = _two_cameras()[:1]
+    dt = 0.1
+    snaps = [[_mainline("x", -250.0 + 20.0 * k * dt, 20.0)] for k in range(20)]
+    snaps += [[] for _ in range(30)]  # occluded: the camera reports no tracks
+    out = _run(src, fusion, snaps, dt)
+    last_seen = 19
+    coasting = out[last_seen + 19].trajectories  # 1.9 s without an observation: predicted on
+    assert len(coasting) == 1
+    assert _station(coasting[0]) == pytest.approx(-250.0 + 20.0 * (last_seen + 19) * dt, abs=0.5)
+    assert coasting[0].pos_std_m > out[last_seen].trajectories[0].pos_std_m
+    assert out[last_seen + 21].trajectories == []
+    assert fusion.counters.expired == 1
+    assert fusion.vehicles == {} and fusion.assoc == {}
+
+
+def test_bad_input_is_counted_and_does_not_disturb_the_state():
+    fusion = Fusion(GEO)
+
+    def track(tid, dist, part="mainline"):
+        return Track(track_id=tid, x1_px=0.0, y1_px=0.0, x2_px=10.0, y2_px=10.0,
+                     class_name="car", score=0.9, part=part, distance_m=dist, lane=0,
+                     x_m=dist, y_m=0.0)
+
+    for k in range(5):
+        fusion.on_tracks(CameraTracks(t_ns=_ns(0.1 * k), camera_id="a", frame_index=k,
+                                      tracks=[track(1, 500.0 + 2.0 * k)]))
+    assert fusion.counters.rejected == 0
+    fusion.on_tracks(CameraTracks(t_ns=_ns(0.5), camera_id="a", frame_index=5,
+                                  tracks=[track(1, 510.0), track(2, math.nan),
+                                          track(3, math.inf), track(4, 1.0, "r9")]))
+    assert fusion.counters.rejected == 3
+    # A frame older than the camera's newest, and a repeated frame: rejected whole.
+    fusion.on_tracks(CameraTracks(t_ns=_ns(0.2), camera_id="a", frame_index=2,
+                                  tracks=[track(1, 0.0)]))
+    fusion.on_tracks(CameraTracks(t_ns=_ns(0.5), camera_id="a", frame_index=5,
+                                  tracks=[track(1, 0.0)]))
+    assert fusion.counters.rejected == 5
+    traj = fusion.trajectories(_ns(0.5), "test").trajectories
+    assert len(traj) == 1 and fusion.counters.new_vehicles == 1
+    assert traj[0].distance_m == pytest.approx(510.0, abs=0.1)
+    assert traj[0].speed_mps == pytest.approx(20.0, abs=0.5)
+
+
+def test_default_views_cover_the_site_with_overlaps():
+    views = default_views(GEO, 3)
+    assert views[0].station_from_m == pytest.approx(-450.0)
+    assert views[-1].station_to_m == pytest.approx(250.0)
+    for a, b in zip(views, views[1:], strict=False):
+        assert a.station_to_m - b.station_from_m == pytest.approx(40.0)
+    src = CameraSource(views[0], geo=GEO)
+    snap = [_mainline("v", -300.0, 20.0)]
+    first = src.tracks(snap, 0)[0].track_id
+    assert src.tracks(snap, 1)[0].track_id == first
+    assert src.tracks([], 2) == []
+    assert src.tracks(snap, 3)[0].track_id != first  # seen again: a new track
+
+
+# ---------------------------------------------------------------------------------------------
+# Real processes
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start(module: str, hub: int, *args: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", module, "--listen", f"tcp/127.0.0.1:{_free_port()}",
+           "--connect", f"tcp/127.0.0.1:{hub}", *args]
+    return subprocess.Popen(cmd, cwd=config.ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+@contextmanager
+def _processes(*procs: subprocess.Popen):
+    try:
+        yield procs
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def _path(part: str, lane: int) -> tuple[str, int]:
+    return ("ramp", 0) if part != "mainline" else ("mainline", lane)
+
+
+SHORT = ["sim.warmup_s=20", "sim.window_s=30", "sim.drain_max_s=30", "site.mainline.lanes=2",
+         "sim.ramp_vph=600"]
+
+
+@pytest.mark.sumo
+def test_three_cameras_fused_over_the_bus_match_the_ground_truth(tmp_path):
+    hub = _free_port()
+    sets = [a for s in SHORT for a in ("--set", s)]
+    site = config.load().site.name
+    bus = busmod.Bus.open(busmod.loopback_config(hub), "test", "fusion", site,
+                          heartbeat_period_s=None)
+    got: list[Trajectories] = []
+    lock = threading.Lock()
+
+    def on_traj(m: Trajectories, _key: str) -> None:
+        with lock:
+            got.append(m)
+
+    bus.subscribe("trajectories", on_traj)
+    report = tmp_path / "truth.json"
+    try:
+        with _processes(_start("services.denoise.main", hub, "--rate-hz", "20", *sets)) as (den,):
+            t_end = time.monotonic() + 20.0
+            while ("denoise", "1") not in set(bus.alive(timeout_s=0.3)):
+                assert time.monotonic() < t_end and den.poll() is None, "denoise did not start"
+            cams = _start("sim.cameras", hub, "--cameras", "3", "--seed", "2", "--pos-noise-m",
+                          "0.3", "--real-time-factor", "10", "--max-steps", "110",
+                          "--wait-for", "denoise", "--report", str(report), *sets)
+            with _processes(cams):
+                out, _ = cams.communicate(timeout=30)
+                assert cams.returncode == 0, out
+            time.sleep(0.3)
+        den_log = den.stdout.read()
+    finally:
+        bus.close()
+    truth = json.loads(report.read_text())
+    lo, hi = truth["coverage_m"]
+    steps = {s["t_ns"]: s for s in truth["steps"]}
+    with lock:
+        msgs = [m for m in got if m.t_ns in steps and steps[m.t_ns]["t_s"] >= 10.0]
+    assert len(msgs) > 50, f"{len(got)} trajectories received\n{den_log}"
+    assert all(m.source == "denoise/1" for m in got)
+
+    # A vehicle in its first frame in coverage is not published yet (one frame gives no speed).
+    first_k = {}
+    for st in truth["steps"]:
+        for vid, *_rest in st["vehicles"]:
+            first_k.setdefault(vid, st["k"])
+    count_diff = []
+    confirmed_diff = []
+    speed_err = []
+    duplicates = 0
+    matched: dict[str, list[str]] = defaultdict(list)
+    unmatched = checked = 0
+    for m in msgs:
+        fused = [(t.vehicle_id, _path(t.part, t.lane), _station(t)) for t in m.trajectories]
+        fused = [f for f in fused if lo <= f[2] <= hi]
+        step = steps[m.t_ns]
+        count_diff.append(len(fused) - len(step["vehicles"]))
+        entering = sum(1 for v in step["vehicles"] if first_k[v[0]] == step["k"])
+        confirmed_diff.append(len(fused) - len(step["vehicles"]) + entering)
+        speeds = {t.vehicle_id: t.speed_mps for t in m.trajectories}
+        for i, (_, pa, sa) in enumerate(fused):
+            duplicates += sum(1 for _, pb, sb in fused[i + 1:] if pa == pb and abs(sa - sb) < 2)
+        for vid, part, _dist, lane, station, speed in step["vehicles"]:
+            if first_k[vid] == step["k"]:
+                continue
+            checked += 1
+            near = [(abs(s - station), fid) for fid, p, s in fused if p == _path(part, lane)]
+            best = min(near, default=None)
+            if best is None or best[0] > 3.0:
+                unmatched += 1
+                continue
+            matched[vid].append(best[1])
+            speed_err.append(speeds[best[1]] - speed)
+    switches = {vid: sum(1 for a, b in zip(ids, ids[1:], strict=False) if a != b)
+                for vid, ids in matched.items()}
+    # Vehicles whose path crossed a camera boundary while the test watched.
+    bounds = [v["station_to_m"] for v in truth["cameras"][:-1]]
+    stations = defaultdict(list)
+    for m in msgs:
+        for vid, _part, _dist, _lane, station, _speed in steps[m.t_ns]["vehicles"]:
+            stations[vid].append(station)
+    crossing = [vid for vid, s in stations.items() if any(min(s) < b < max(s) for b in bounds)]
+    diffs = np.abs(np.array(count_diff))
+    speed_rms = float(np.sqrt(np.mean(np.square(speed_err))))
+    print(f"\n{len(msgs)} fused snapshots; true vehicles per snapshot "
+          f"{np.mean([len(steps[m.t_ns]['vehicles']) for m in msgs]):.1f}; |fused - true| "
+          f"mean {diffs.mean():.2f} max {diffs.max()}, {sum(1 for d in confirmed_diff if d)} "
+          f"snapshots differ without the vehicles in their first frame; duplicates {duplicates}; "
+          f"{len(matched)} true vehicles, {len(crossing)} crossing a camera boundary, "
+          f"id switches {sum(switches.values())}; {unmatched} of {checked} true positions "
+          f"without a fused vehicle within 3 m; speed error rms {speed_rms:.2f} m/s")
+    # Vehicles enter the site on two mainline lanes and the ramp: a few per frame at most.
+    assert diffs.max() <= 3 and diffs.mean() <= 1.0
+    assert sum(1 for d in confirmed_diff if d) <= 0.05 * len(msgs)
+    assert speed_rms < 1.0
+    assert duplicates == 0
+    assert len(crossing) >= 5
+    assert sum(switches.values()) == 0, {v: s for v, s in switches.items() if s}
+    assert unmatched <= 0.01 * checked
+    assert "denoise 1 stopped" in den_log
