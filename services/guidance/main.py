@@ -97,8 +97,9 @@ class GuidanceService:
             if g is None:
                 return
             self._cycle(g)
-            if self.want_take_over and self.role == "standby":
-                self.want_take_over = False
+            if self.want_take_over and self.role == "standby" and self.takeover_at is None:
+                # Asked again every cycle until the handover is announced: the primary may not
+                # have seen this instance's liveliness yet, or the request may be lost.
                 self.bus.publish("control", Control(service=SERVICE, command="swap",
                                                     to_instance=self.me), service=SERVICE)
 
@@ -155,9 +156,10 @@ class GuidanceService:
 
     def on_control(self, msg: Control, _key: str) -> None:
         with self.lock:
-            if msg.command == "swap" and self.role == "primary":
+            if msg.command == "swap" and self.role == "primary" and self.handover_at is None:
                 others = sorted(self.alive - {self.me})
-                to = msg.to_instance if msg.to_instance in others else (
+                # A named requester is alive (it just spoke) even if its token is not seen yet.
+                to = msg.to_instance if msg.to_instance and msg.to_instance != self.me else (
                     others[0] if others else "")
                 if not to:
                     log.warning("swap requested but no standby is alive: staying primary")
@@ -168,10 +170,20 @@ class GuidanceService:
                                                     from_instance=self.me, to_instance=to,
                                                     at_cycle=at), service=SERVICE)
                 log.info("handing over to %s at cycle %d", to, at)
-            elif msg.command == "handover" and msg.to_instance == self.me:
-                self.takeover_at = msg.at_cycle
+            elif msg.command == "handover" and msg.to_instance == self.me \
+                    and self.role == "standby":
+                self.want_take_over = False
                 self.primary = msg.from_instance
-                log.info("will take over from %s at cycle %d", msg.from_instance, msg.at_cycle)
+                if self.pending is not None and self.pending.cycle >= msg.at_cycle:
+                    # The announcement came late: the handover cycle is already computed.
+                    log.info("taking over from %s at cycle %d (announced late)",
+                             msg.from_instance, self.pending.cycle)
+                    self.role = self.bus.role = "primary"
+                    self._publish(self.pending)
+                else:
+                    self.takeover_at = msg.at_cycle
+                    log.info("will take over from %s at cycle %d", msg.from_instance,
+                             msg.at_cycle)
 
     # -- failover ----------------------------------------------------------------------------
 
