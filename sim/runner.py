@@ -26,24 +26,11 @@ from rampguide.config import Config
 from services.guidance.core import (
     Geometry,
     GuidanceParams,
-    Part,
-    VehicleState,
     advise,
 )
+from sim.arm import ArmSim
 from sim.demand import make_trips, write_routes
-from sim.network import (
-    EDGE_MAIN_DOWN,
-    EDGE_MAIN_UP,
-    EDGE_MERGE,
-    EDGE_R1,
-    EDGE_R2,
-    build_network,
-)
-
-# laneChangeMode bits: strategic 01, cooperative 01/00, speed gain 01, keep right 01,
-# respect others 10, sublane 01. SUMO's default is 1621; without cooperative changes 1617.
-LCM_COOPERATIVE = 1621
-LCM_NON_COOPERATIVE = 1617
+from sim.network import build_network
 
 
 def _sumo_binary() -> str:
@@ -130,36 +117,6 @@ class _Prepared:
         self.routes = write_routes(self.trips, cfg.params, folder / f"seed{seed}.rou.xml")
 
 
-def _snapshot(results: dict[str, dict[int, Any]], geo: Geometry,
-              records: dict[str, VehicleRecord], vars_: Any) -> list[VehicleState]:
-    upstream = geo.upstream_length_m
-    out: list[VehicleState] = []
-    for vid, r in results.items():
-        road = r[vars_.VAR_ROAD_ID]
-        pos = r[vars_.VAR_LANEPOSITION]
-        lane = r[vars_.VAR_LANE_INDEX]
-        if road == EDGE_MAIN_UP:
-            part, dist, ln = Part.MAINLINE, pos, lane
-        elif road == EDGE_MERGE:
-            if lane == 0:
-                part, dist, ln = Part.R3, pos, 0
-            else:
-                part, dist, ln = Part.MAINLINE, upstream + pos, lane - 1
-        elif road == EDGE_MAIN_DOWN:
-            part, dist, ln = Part.MAINLINE, upstream + geo.r3_length_m + pos, lane
-        elif road == EDGE_R1:
-            part, dist, ln = Part.R1, pos, 0
-        elif road == EDGE_R2:
-            part, dist, ln = Part.R2, pos, 0
-        else:
-            continue
-        rec = records[vid]
-        out.append(VehicleState(vid, part, dist, max(r[vars_.VAR_SPEED], 0.0),
-                                r[vars_.VAR_ACCELERATION], ln, rec.equipped,
-                                r[vars_.VAR_LENGTH]))
-    return out
-
-
 def sumo_command(cfg: Config, prep: _Prepared, seed: int) -> list[str]:
     """The SUMO command line of one arm (shared with the digital twin)."""
     p = cfg.params
@@ -185,130 +142,34 @@ def run_arm(cfg: Config, seed: int, guided: bool, *, prepared: _Prepared | None 
         raise ValueError(f"unknown SUMO backend '{backend}' (libsumo or traci)")
     from traci import constants as tc
 
-    p = cfg.params
     with tempfile.TemporaryDirectory(prefix="rampguide-sim-") as tmp:
         folder = Path(workdir) if workdir else Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
         prep = prepared or _Prepared(cfg, seed, folder)
-        step = p["sim.step_s"]
-        t_w0 = p["sim.warmup_s"]
-        t_w1 = t_w0 + p["sim.window_s"]
-        t_max = t_w1 + p["sim.drain_max_s"]
-        cmd = [_sumo_binary(), "-n", str(prep.net), "-r", str(prep.routes),
-               "--step-length", str(step), "--seed", str(seed), "--no-step-log", "true",
-               "--no-warnings", "true", "--collision.action", "warn",
-               "--collision.check-junctions", "true", "--collision.mingap-factor", "0",
-               "--time-to-teleport", "300", "--max-depart-delay", "-1",
-               "--end", str(t_max + 1)]
-        traci.start(cmd)
+        traci.start(sumo_command(cfg, prep, seed))
         try:
-            return _loop(traci, tc, cfg, seed, guided, prep, step, t_w0, t_w1, t_max, trace)
+            return _loop(traci, tc, cfg, guided, prep, seed, trace)
         finally:
             traci.close()
 
 
-def _loop(traci: Any, tc: Any, cfg: Config, seed: int, guided: bool, prep: _Prepared,
-          step: float, t_w0: float, t_w1: float, t_max: float,
-          trace: dict[str, list[tuple[float, float, float]]] | None) -> ArmResult:
-    p = cfg.params
-    site = cfg.site
-    geo = Geometry(site.upstream_length_m, site.r1_length_m, site.r2_length_m,
-                   site.r3_length_m, site.mainline_speed_limit_mps)
-    gparams = GuidanceParams.from_config(p, site.mainline_speed_limit_mps)
-    lcm = LCM_COOPERATIVE if p["sim.cooperative"] else LCM_NON_COOPERATIVE
-    hard = -p["sim.hard_brake_mps2"]
-    records = {tr.vehicle_id: VehicleRecord(tr.vehicle_id, tr.ramp, tr.equipped, tr.depart_s)
-               for tr in prep.trips}
-    in_set = {vid for vid, r in records.items() if t_w0 <= r.scheduled_s < t_w1}
-    pending = set(in_set)
-    sub_vars = [tc.VAR_ROAD_ID, tc.VAR_LANEPOSITION, tc.VAR_LANE_INDEX, tc.VAR_SPEED,
-                tc.VAR_ACCELERATION, tc.VAR_FUELCONSUMPTION, tc.VAR_LENGTH]
-    ramp_roads = {EDGE_R1, EDGE_R2}
-    cycle_steps = max(1, round(p["guidance.cycle_s"] / step))
-    collisions: set[tuple[str, str]] = set()
-    teleports = 0
-    queue_samples: list[int] = []
-    advice_count = 0
-    vehicle_steps = 0
-    k = 0
-    t = 0.0
-    ramp_ids_sorted = sorted((r.scheduled_s, vid) for vid, r in records.items() if r.ramp)
-    ramp_sched_idx = 0
-    ramp_departed = 0
+def _loop(traci: Any, tc: Any, cfg: Config, guided: bool, prep: _Prepared, seed: int,
+          trace: dict[str, list[tuple[Any, ...]]] | None) -> ArmResult:
+    """The in-process arm: every guidance cycle the guidance core advises on the snapshot and
+    the advised drivers follow it in the same step (sim/twin.py does the same over the bus)."""
+    sim = ArmSim(traci, tc, cfg, prep.trips, VehicleRecord, trace)
+    gparams = GuidanceParams.from_config(cfg.params, cfg.site.mainline_speed_limit_mps)
     memory: dict[str, str | None] = {}
-    while True:
-        traci.simulationStep()
-        k += 1
-        t = k * step
-        for vid in traci.simulation.getDepartedIDList():
-            rec = records[vid]
-            rec.depart_s = t - step
-            traci.vehicle.subscribe(vid, sub_vars)
-            traci.vehicle.subscribeLeader(vid, 200.0)
-            if not rec.ramp:
-                traci.vehicle.setLaneChangeMode(vid, lcm)
-            else:
-                ramp_departed += 1
-        for vid in traci.simulation.getArrivedIDList():
-            records[vid].arrive_s = t
-            pending.discard(vid)
-        teleports += traci.simulation.getStartingTeleportNumber()
-        if traci.simulation.getCollidingVehiclesNumber():
-            for c in traci.simulation.getCollisions():
-                collisions.add((c.collider, c.victim))
-        results = traci.vehicle.getAllSubscriptionResults()
-        vehicle_steps += len(results)
-        stopped_on_ramp = 0
-        for vid, r in results.items():
-            rec = records[vid]
-            if vid not in in_set:
-                continue
-            fuel_rate = r[tc.VAR_FUELCONSUMPTION]
-            if fuel_rate > 0:  # INVALID (< 0) while a vehicle teleports
-                rec.fuel_mg += fuel_rate * step
-            acc = r[tc.VAR_ACCELERATION]
-            if acc < hard:
-                if not rec.braking:
-                    rec.hard_brakes += 1
-                rec.braking = True
-            else:
-                rec.braking = False
-            lead = r.get(tc.VAR_LEADER)
-            v = r[tc.VAR_SPEED]
-            if lead and lead[0]:
-                lr = results.get(lead[0])
-                if lr is not None:
-                    closing = v - lr[tc.VAR_SPEED]
-                    if closing > 0.1:
-                        ttc = max(lead[1], 0.0) / closing
-                        if ttc < rec.min_ttc_s:
-                            rec.min_ttc_s = ttc
-            if rec.ramp and v < 1.0 and (r[tc.VAR_ROAD_ID] in ramp_roads or (
-                    r[tc.VAR_ROAD_ID] == EDGE_MERGE and r[tc.VAR_LANE_INDEX] == 0)):
-                stopped_on_ramp += 1
-            if trace is not None:
-                trace.setdefault(vid, []).append((t, r[tc.VAR_ROAD_ID], r[tc.VAR_LANEPOSITION],
-                                                  v, r[tc.VAR_LANE_INDEX]))
-        while (ramp_sched_idx < len(ramp_ids_sorted)
-               and ramp_ids_sorted[ramp_sched_idx][0] <= t):
-            ramp_sched_idx += 1
-        backlog = ramp_sched_idx - ramp_departed
-        if t_w0 <= t < t_w1:
-            queue_samples.append(stopped_on_ramp + backlog)
-        if guided and k % cycle_steps == 0:
-            snap = _snapshot(results, geo, records, tc)
-            g = advise(snap, geo, gparams, memory)
+    while not sim.done():
+        sim.step()
+        if guided and sim.cycle_due():
+            g = advise(sim.snapshot(), sim.geo, gparams, memory)
             memory = g.memory
             for a in g.advice:
-                traci.vehicle.slowDown(a.vehicle_id, a.speed_mps, gparams.cycle_s)
-                records[a.vehicle_id].advised = True
-                advice_count += 1
-        if t >= t_w1 and not pending:
-            break
-        if t >= t_max:
-            break
-    return _summarise(cfg, seed, guided, records, in_set, collisions, teleports, queue_samples,
-                      advice_count, t, vehicle_steps, geo)
+                sim.apply(a.vehicle_id, a.speed_mps, gparams.cycle_s)
+    return _summarise(cfg, seed, guided, sim.records, sim.in_set, sim.collisions,
+                      sim.teleports, sim.queue_samples, sim.advice_count, sim.t,
+                      sim.vehicle_steps, sim.geo)
 
 
 def _free_flow_s(rec: VehicleRecord, cfg: Config) -> float:
