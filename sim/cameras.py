@@ -14,11 +14,9 @@ every step, so a test can compare what the fusion publishes with where the vehic
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
-import signal
 import tempfile
 import threading
 import time
@@ -29,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from rampguide import bus as busmod
-from rampguide import config
+from rampguide import config, service
 from schemas.messages import CameraTracks, SimClock, Track
 from services.guidance.core import Geometry, Part, VehicleState
 
@@ -217,27 +215,9 @@ def run_cameras(cfg: config.Config, seed: int, bus: busmod.Bus, n_cameras: int, 
     }
 
 
-def _wait_for(bus: busmod.Bus, services: set[str], timeout_s: float,
-              stop: threading.Event) -> None:
-    deadline = time.monotonic() + timeout_s
-    while services and not stop.is_set():
-        missing = services - {svc for svc, _ in bus.alive(timeout_s=0.5)}
-        if not missing:
-            return
-        if time.monotonic() > deadline:
-            log.error("services not alive after %.0f s: %s; starting anyway", timeout_s,
-                      ", ".join(sorted(missing)))
-            return
-        time.sleep(0.2)
-
-
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="rampguide cameras", description=__doc__.splitlines()[0])
-    ap.add_argument("--site", type=Path, default=None)
-    ap.add_argument("--params", type=Path, default=None)
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap = service.parser("rampguide cameras", __doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--instance", default="1")
     ap.add_argument("--cameras", type=int, default=3, help="number of cameras (default 3)")
     ap.add_argument("--pos-noise-m", type=float, default=0.0,
                     help="standard deviation of each camera's position error along the road")
@@ -246,28 +226,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
     ap.add_argument("--report", type=Path, default=None,
                     help="write the ground truth of every step (JSON)")
-    ap.add_argument("--wait-for", default="",
-                    help="comma-separated services whose instances must be alive before the "
-                         "simulation starts (e.g. denoise)")
-    ap.add_argument("--wait-for-s", type=float, default=30.0)
-    busmod.add_zenoh_args(ap)
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    try:
-        cfg = config.load(args.site, args.params, args.overrides)
-    except config.ConfigError as err:
-        log.error("%s", err)
+    service.add_wait_for(ap, "denoise")
+    args = service.parse(ap, argv)
+    started = service.start(args, log)
+    if started is None:
         return 2
+    cfg, stop = started
     if args.cameras < 1 or args.pos_noise_m < 0:
         log.error("--cameras must be >= 1 and --pos-noise-m >= 0")
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    bus = busmod.Bus.open(busmod.zenoh_config(args), "cameras", args.instance, cfg.site.name)
+    bus = service.open_bus(args, "cameras", cfg)
     try:
-        _wait_for(bus, {w.strip() for w in args.wait_for.split(",") if w.strip()},
-                  args.wait_for_s, stop)
+        service.wait_for(bus, args.wait_for, args.wait_for_s, stop, log)
         log.info("%d twin cameras, seed %d, site %s", args.cameras, args.seed, cfg.site.name)
         res = run_cameras(cfg, args.seed, bus, args.cameras, pos_noise_m=args.pos_noise_m,
                           real_time_factor=args.real_time_factor, max_steps=args.max_steps,

@@ -19,11 +19,9 @@ guidance cycle boundary of the simulation is a cycle boundary of the guidance se
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
-import signal
 import tempfile
 import threading
 import time
@@ -33,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from rampguide import bus as busmod
-from rampguide import config
+from rampguide import config, service
 from schemas.messages import Guidance, ObuInstruction, SimClock, Trajectories, Trajectory
 from sim.arm import ArmSim
 
@@ -162,12 +160,8 @@ def run_twin(cfg: config.Config, seed: int, bus: busmod.Bus, *, lockstep: bool =
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="rampguide twin", description=__doc__.splitlines()[0])
-    ap.add_argument("--site", type=Path, default=None)
-    ap.add_argument("--params", type=Path, default=None)
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap = service.parser("rampguide twin", __doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--instance", default="1")
     ap.add_argument("--no-lockstep", dest="lockstep", action="store_false")
     ap.add_argument("--wait-s", type=float, default=2.0,
                     help="lockstep: longest wait for a cycle's advice (s)")
@@ -178,34 +172,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speed-noise-mps", type=float, default=0.0)
     ap.add_argument("--dropout", type=float, default=0.0)
     ap.add_argument("--report", type=Path, default=None, help="write the arm's result (JSON)")
-    ap.add_argument("--wait-for", default="",
-                    help="comma-separated services whose instances must be alive before the "
-                         "simulation starts (e.g. guidance,rsu_gateway,recorder)")
-    ap.add_argument("--wait-for-s", type=float, default=30.0)
-    busmod.add_zenoh_args(ap)
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    try:
-        cfg = config.load(args.site, args.params, args.overrides)
-    except config.ConfigError as err:
-        log.error("%s", err)
+    service.add_wait_for(ap, "guidance,rsu_gateway,recorder")
+    args = service.parse(ap, argv)
+    started = service.start(args, log)
+    if started is None:
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    bus = busmod.Bus.open(busmod.zenoh_config(args), "twin", args.instance, cfg.site.name)
+    cfg, stop = started
+    bus = service.open_bus(args, "twin", cfg)
     try:
-        wanted = {w.strip() for w in args.wait_for.split(",") if w.strip()}
-        deadline = time.monotonic() + args.wait_for_s
-        while wanted and not stop.is_set():
-            missing = wanted - {svc for svc, _ in bus.alive(timeout_s=0.5)}
-            if not missing:
-                break
-            if time.monotonic() > deadline:
-                log.error("services not alive after %.0f s: %s; starting anyway",
-                          args.wait_for_s, ", ".join(sorted(missing)))
-                break
-            time.sleep(0.2)
+        service.wait_for(bus, args.wait_for, args.wait_for_s, stop, log)
         log.info("twin seed %d on site %s: %s", args.seed, cfg.site.name,
                  "lockstep" if args.lockstep else f"real-time factor {args.real_time_factor}")
         res = run_twin(cfg, args.seed, bus, lockstep=args.lockstep, wait_s=args.wait_s,

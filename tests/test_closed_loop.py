@@ -3,62 +3,17 @@
 
 from __future__ import annotations
 
-import signal
-import socket
-import subprocess
-import sys
-import time
-from contextlib import contextmanager
-
 import pytest
 
 from rampguide import bus as busmod
 from rampguide import config
 from sim.runner import run_arm
 from sim.twin import run_twin
+from tests.procs import free_port, processes, service, wait_for
 
 pytestmark = pytest.mark.sumo
 
 SHORT = ["sim.warmup_s=30", "sim.window_s=60", "sim.drain_max_s=200", "sim.ramp_vph=500"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def service(module: str, hub: int, *args: str) -> subprocess.Popen:
-    port = free_port()
-    cmd = [sys.executable, "-m", module, "--listen", f"tcp/127.0.0.1:{port}",
-           "--connect", f"tcp/127.0.0.1:{hub}", *args]
-    return subprocess.Popen(cmd, cwd=config.ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-
-
-@contextmanager
-def processes(*procs: subprocess.Popen):
-    try:
-        yield procs
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-
-
-def wait_for(pred, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return pred()
 
 
 def test_closed_loop_over_the_bus_equals_the_in_process_evaluation():

@@ -21,7 +21,7 @@ from schemas import topics
 from schemas.messages import Guidance, decode
 from services.recorder.replay import replay
 from sim.runner import run_arm
-from tests.test_closed_loop import free_port, processes, service, wait_for
+from tests.procs import free_port, processes, service, wait_for
 
 pytestmark = [pytest.mark.sumo, pytest.mark.slow]
 

@@ -5,14 +5,9 @@ from __future__ import annotations
 
 import json
 import math
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 from collections import defaultdict
-from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -23,6 +18,7 @@ from schemas.messages import CameraTracks, Track, Trajectories, encode
 from services.denoise.fusion import Fusion
 from services.guidance.core import Geometry, Part, VehicleState
 from sim.cameras import CameraSource, CameraView, default_views
+from tests.procs import free_port, processes, service
 
 GEO = Geometry(800.0, 150.0, 100.0, 150.0, 100 / 3.6)
 T0 = 1_700_000_000_000_000_000
@@ -180,35 +176,6 @@ def test_default_views_cover_the_site_with_overlaps():
 # Real processes
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _start(module: str, hub: int, *args: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", module, "--listen", f"tcp/127.0.0.1:{_free_port()}",
-           "--connect", f"tcp/127.0.0.1:{hub}", *args]
-    return subprocess.Popen(cmd, cwd=config.ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-
-
-@contextmanager
-def _processes(*procs: subprocess.Popen):
-    try:
-        yield procs
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-
-
 def _path(part: str, lane: int) -> tuple[str, int]:
     return ("ramp", 0) if part != "mainline" else ("mainline", lane)
 
@@ -219,7 +186,7 @@ SHORT = ["sim.warmup_s=20", "sim.window_s=30", "sim.drain_max_s=30", "site.mainl
 
 @pytest.mark.sumo
 def test_three_cameras_fused_over_the_bus_match_the_ground_truth(tmp_path):
-    hub = _free_port()
+    hub = free_port()
     sets = [a for s in SHORT for a in ("--set", s)]
     site = config.load().site.name
     bus = busmod.Bus.open(busmod.loopback_config(hub), "test", "fusion", site,
@@ -234,14 +201,14 @@ def test_three_cameras_fused_over_the_bus_match_the_ground_truth(tmp_path):
     bus.subscribe("trajectories", on_traj)
     report = tmp_path / "truth.json"
     try:
-        with _processes(_start("services.denoise.main", hub, "--rate-hz", "20", *sets)) as (den,):
+        with processes(service("services.denoise.main", hub, "--rate-hz", "20", *sets)) as (den,):
             t_end = time.monotonic() + 20.0
             while ("denoise", "1") not in set(bus.alive(timeout_s=0.3)):
                 assert time.monotonic() < t_end and den.poll() is None, "denoise did not start"
-            cams = _start("sim.cameras", hub, "--cameras", "3", "--seed", "2", "--pos-noise-m",
+            cams = service("sim.cameras", hub, "--cameras", "3", "--seed", "2", "--pos-noise-m",
                           "0.3", "--real-time-factor", "10", "--max-steps", "110",
                           "--wait-for", "denoise", "--report", str(report), *sets)
-            with _processes(cams):
+            with processes(cams):
                 out, _ = cams.communicate(timeout=30)
                 assert cams.returncode == 0, out
             time.sleep(0.3)

@@ -13,7 +13,7 @@ import pytest
 from rampguide import bus as busmod
 from rampguide import config
 from schemas.messages import Guidance, Trajectories, Trajectory
-from tests.test_closed_loop import free_port, processes, service, wait_for
+from tests.procs import free_port, processes, service, wait_for
 
 CYCLE_S = 0.2
 SETS = ["--set", f"guidance.cycle_s={CYCLE_S}"]

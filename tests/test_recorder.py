@@ -620,6 +620,13 @@ def test_replay_timing_filter_offset_merge_and_loop(tmp_path):
             t = T0 + i * 100 * MS + 25 * MS
             w.write(CLOCK_KEY, clock(100 + i, t, source="sim/2"), t)
         w.close()
+        # Earlier replays' local deliveries may still be in flight on Zenoh's threads: let the
+        # inbox go quiet (bounded) before starting afresh.
+        deadline = time.monotonic() + TIMEOUT_S
+        last = -1
+        while len(inbox.snapshot()) != last and time.monotonic() < deadline:
+            last = len(inbox.snapshot())
+            time.sleep(0.3)
         inbox.items.clear()
         r = replay.replay([w.files[0], path], bus, rate=0, topics=["sim.clock"])
         assert r["published"] == 16

@@ -11,14 +11,12 @@ withdraws its advice as it does for any silent input, instead of being fed repea
 
 from __future__ import annotations
 
-import argparse
 import logging
-import signal
 import threading
 import time
 
 from rampguide import bus as busmod
-from rampguide import config
+from rampguide import config, service
 from schemas.messages import CameraTracks
 from services.denoise.fusion import Fusion
 from services.guidance.core import Geometry
@@ -64,11 +62,7 @@ class DenoiseService:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="rampguide denoise", description=__doc__.splitlines()[0])
-    ap.add_argument("--site", default=None)
-    ap.add_argument("--params", default=None)
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
-    ap.add_argument("--instance", default="1")
+    ap = service.parser("rampguide denoise", __doc__.splitlines()[0])
     ap.add_argument("--rate-hz", type=float, default=10.0,
                     help="trajectories published per wall-clock second at most (default 10)")
     ap.add_argument("--gate-m", type=float, default=4.0,
@@ -78,21 +72,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="a vehicle no camera has seen for this long is dropped (s)")
     ap.add_argument("--meas-std-m", type=float, default=0.5,
                     help="one camera's position error along the road (m)")
-    busmod.add_zenoh_args(ap)
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    try:
-        cfg = config.load(args.site, args.params, args.overrides)
-    except config.ConfigError as err:
-        log.error("%s", err)
+    args = service.parse(ap, argv)
+    started = service.start(args, log)
+    if started is None:
         return 2
+    cfg, stop = started
     if not args.rate_hz > 0:
         log.error("--rate-hz must be positive, not %s", args.rate_hz)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    bus = busmod.Bus.open(busmod.zenoh_config(args), SERVICE, args.instance, cfg.site.name)
+    bus = service.open_bus(args, SERVICE, cfg)
     try:
         svc = DenoiseService(cfg, bus, gate_m=args.gate_m, lost_after_s=args.lost_after_s,
                              meas_std_m=args.meas_std_m)

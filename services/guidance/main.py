@@ -19,16 +19,14 @@ cycle h on. No cycle is missed and none is published twice.
 
 from __future__ import annotations
 
-import argparse
 import logging
-import signal
 import threading
 import time
 
 import zenoh
 
 from rampguide import bus as busmod
-from rampguide import config
+from rampguide import config, service
 from schemas import topics
 from schemas.messages import Control, Guidance, Trajectories
 from services.guidance.node import GuidanceNode
@@ -235,30 +233,19 @@ class GuidanceService:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="rampguide guidance", description=__doc__.splitlines()[0])
-    ap.add_argument("--site", default=None)
-    ap.add_argument("--params", default=None)
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
-    ap.add_argument("--instance", default="a")
+    ap = service.parser("rampguide guidance", __doc__.splitlines()[0], instance="a")
     ap.add_argument("--standby", action="store_true", help="start as a standby")
     ap.add_argument("--take-over", action="store_true",
                     help="start as a standby and ask the primary to hand over (a new version)")
     ap.add_argument("--takeover-after-s", type=float, default=None,
                     help="a standby takes over after this long without guidance from the "
                          "primary (default 1.5 cycles)")
-    busmod.add_zenoh_args(ap)
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    try:
-        cfg = config.load(args.site, args.params, args.overrides)
-    except config.ConfigError as err:
-        log.error("%s", err)
+    args = service.parse(ap, argv)
+    started = service.start(args, log)
+    if started is None:
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    bus = busmod.Bus.open(busmod.zenoh_config(args), SERVICE, args.instance, cfg.site.name,
-                          heartbeat_period_s=0.25)
+    cfg, stop = started
+    bus = service.open_bus(args, SERVICE, cfg, heartbeat_period_s=0.25)
     svc = GuidanceService(cfg, bus, standby=args.standby, takeover_after_s=args.takeover_after_s,
                           take_over=args.take_over)
     try:

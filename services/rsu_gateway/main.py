@@ -7,14 +7,12 @@ OBUs, authentication, binding tracks to OBUs) is its own piece of work.
 
 from __future__ import annotations
 
-import argparse
 import logging
-import signal
 import threading
 import time
 
 from rampguide import bus as busmod
-from rampguide import config
+from rampguide import service
 from schemas.messages import Guidance, ObuInstruction
 from services.rsu_gateway.core import Gateway
 
@@ -55,24 +53,13 @@ class GatewayService:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="rampguide rsu-gateway", description=__doc__.splitlines()[0])
-    ap.add_argument("--site", default=None)
-    ap.add_argument("--params", default=None)
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
-    ap.add_argument("--instance", default="1")
-    busmod.add_zenoh_args(ap)
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    try:
-        cfg = config.load(args.site, args.params, args.overrides)
-    except config.ConfigError as err:
-        log.error("%s", err)
+    ap = service.parser("rampguide rsu-gateway", __doc__.splitlines()[0])
+    args = service.parse(ap, argv)
+    started = service.start(args, log)
+    if started is None:
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    bus = busmod.Bus.open(busmod.zenoh_config(args), "rsu_gateway", args.instance,
-                          cfg.site.name)
+    cfg, stop = started
+    bus = service.open_bus(args, "rsu_gateway", cfg)
     svc = GatewayService(bus, cfg.params["guidance.cycle_s"])
     try:
         while not stop.wait(0.1):
