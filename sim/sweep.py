@@ -159,6 +159,13 @@ def run_sweep(cfg: Config, sweep: Sweep, seeds: int, out_dir: Path, workers: int
                 if (key, seed) not in done:
                     tasks.append((key, pc, seed))
 
+    if store.exists() and store.stat().st_size:
+        with open(store, "rb") as fh:
+            fh.seek(-1, 2)
+            cut_short = fh.read(1) != b"\n"
+        if cut_short:  # an interrupted run left half a line: start the next one on its own
+            with open(store, "a") as fh:
+                fh.write("\n")
     with open(store, "a") as fh:
         def on_done(key: str, seed: int, b: dict[str, Any], g: dict[str, Any]) -> None:
             fh.write(json.dumps({"point": key, "seed": seed, "baseline": b, "guided": g}) + "\n")

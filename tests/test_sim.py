@@ -151,3 +151,37 @@ def test_guided_arm_saves_fuel_where_the_baseline_ramp_starts_to_congest():
     assert guided < base
     assert guided_ramp < base_ramp
     assert sum(g["collisions"] for _, g in pairs) == 0
+
+
+def test_sweep_writes_its_outputs_and_resumes(tmp_path):
+    """A small custom sweep: every output is written, a re-run runs nothing again, and a pair
+    lost from the store (an interrupted run) is the only one run again."""
+    import csv
+    import json
+
+    from sim.sweep import Series, Sweep, run_sweep
+
+    cfg = config.load(overrides=SHORT)
+    sweep = Sweep("t", "test", "sim.ramp_vph", "ramp demand (veh/h)", (200.0, 400.0),
+                  (Series("paper", {"guidance.mode": "paper"}),), paper={"paper": "x"})
+    rows = run_sweep(cfg, sweep, 2, tmp_path, workers=2, progress=False)
+    assert [r["value"] for r in rows] == [200.0, 400.0] and all(r["runs"] == 2 for r in rows)
+    for name in ("runs.jsonl", "runs.csv", "summary.csv", "fuel_saving.png", "table.md",
+                 "config.toml"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    with open(tmp_path / "runs.csv") as fh:
+        assert len(list(csv.DictReader(fh))) == 2 * 2 * 2  # points x seeds x arms
+    store = tmp_path / "runs.jsonl"
+    lines = store.read_text().splitlines()
+    assert len(lines) == 4
+    again = run_sweep(cfg, sweep, 2, tmp_path, workers=1, progress=False)
+    assert len(store.read_text().splitlines()) == 4  # nothing ran again
+    assert again == rows
+    # An interrupted run: one pair missing and a line cut in half.
+    store.write_text("\n".join(lines[:3]) + "\n" + lines[3][:40])
+    run_sweep(cfg, sweep, 2, tmp_path, workers=1, progress=False)
+    done = [json.loads(x) for x in store.read_text().splitlines()[3:] if x.startswith("{")
+            and x.endswith("}")]
+    assert len(done) == 1 and (done[0]["point"], done[0]["seed"]) == (
+        json.loads(lines[3])["point"], json.loads(lines[3])["seed"])
+    assert "| paper | 200 |" in (tmp_path / "table.md").read_text()
