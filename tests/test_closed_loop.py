@@ -69,7 +69,18 @@ def test_services_count_and_drop_malformed_messages_and_keep_serving():
                 for payload in bad_payloads:
                     bus.session.put(k, zenoh.ZBytes(payload))
             cfg = config.load(overrides=SHORT)
-            res = run_twin(cfg, 3, bus, lockstep=True, wait_s=3.0)
+
+            def poison(sim) -> None:
+                # While the twin runs: garbage on the keys the twin itself subscribes to.
+                if sim.k % 40 == 0:
+                    for payload in bad_payloads:
+                        bus.session.put(topics.key("obu.instruction", site=site,
+                                                   vehicle="r.1"), zenoh.ZBytes(payload))
+                        bus.session.put(topics.key("guidance", site=site), zenoh.ZBytes(payload))
+
+            res = run_twin(cfg, 3, bus, lockstep=True, wait_s=3.0, on_cycle=poison)
+            assert wait_for(lambda: bus.counters.get("decode_errors.obu.instruction", 0) >= 4,
+                            10)
             assert wait_for(lambda: beats.get("guidance") is not None
                             and beats["guidance"].counters.get("decode_errors", 0) >= 12
                             and beats.get("rsu_gateway") is not None
