@@ -135,3 +135,26 @@ def test_hung_primary_is_replaced_and_steps_down_when_it_returns(hub):
         assert wait_for(lambda: feeder.published_by("b") >= n_b + 10, 20)
         assert feeder.published_by("a") == n_a  # a came back as a standby
     _no_doubles(feeder.cycles())
+
+
+def test_operator_swap_command_hands_over_to_the_standby(hub):
+    import subprocess
+    import sys
+
+    port, feeder = hub
+    a = service("services.guidance.main", port, *SETS, "--instance", "a")
+    b = service("services.guidance.main", port, *SETS, "--instance", "b", "--standby")
+    with processes(a, b):
+        assert wait_for(lambda: feeder.published_by("a") >= 5, 20)
+        res = subprocess.run([sys.executable, "-m", "rampguide.cli", "swap", "guidance",
+                              "--listen", f"tcp/127.0.0.1:{free_port()}", "--connect",
+                              f"tcp/127.0.0.1:{port}"], cwd=config.ROOT, capture_output=True,
+                             text=True, timeout=60)
+        assert res.returncode == 0, res.stderr
+        assert "asked guidance to hand over" in res.stdout
+        assert wait_for(lambda: feeder.published_by("b") >= 5, 20), feeder.cycles()
+        cycles = feeder.cycles()
+    _no_doubles(cycles)
+    first_b = min(c for c, s in cycles.items() if s == ["guidance/b"])
+    assert not [c for c in range(min(cycles), max(cycles) + 1) if c not in cycles]
+    assert all(s == ["guidance/a"] for c, s in cycles.items() if c < first_b)
