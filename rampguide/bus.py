@@ -264,7 +264,7 @@ class Bus:
 
     def __init__(self, session: zenoh.Session, service: str, instance: str, site: str, *,
                  heartbeat_period_s: float | None = 1.0, role: str = "",
-                 owns_session: bool = True) -> None:
+                 owns_session: bool = True, announce: bool = True) -> None:
         _check_identity(service, instance, site, role)
         if heartbeat_period_s is not None and not (math.isfinite(heartbeat_period_s)
                                                    and heartbeat_period_s >= 0):
@@ -287,8 +287,9 @@ class Bus:
         self._subscriptions: list[Subscription] = []
         self._closed = False
         self._stop = threading.Event()
-        self._token = session.liveliness().declare_token(
-            topics.key("alive", site=site, service=service, instance=instance))
+        self._token: Any = None
+        if announce:
+            self.announce()
         self._heartbeat: threading.Thread | None = None
         if heartbeat_period_s:
             self._heartbeat = threading.Thread(
@@ -296,10 +297,19 @@ class Bus:
                 name=f"heartbeat-{self.source}", daemon=True)
             self._heartbeat.start()
 
+    def announce(self) -> None:
+        """Declare this instance's liveliness token. A service that subscribes opens its bus
+        with announce=False and announces once its subscriptions are declared: declarations
+        travel in order, so a peer that sees the token can rely on being heard."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(
+                topics.key("alive", site=self.site, service=self.service,
+                           instance=self.instance))
+
     @classmethod
     def open(cls, config: zenoh.Config | None, service: str, instance: str, site: str, *,
              heartbeat_period_s: float | None = 1.0, role: str = "",
-             rendezvous: str = DEFAULT_RENDEZVOUS) -> Bus:
+             rendezvous: str = DEFAULT_RENDEZVOUS, announce: bool = True) -> Bus:
         """Open a session (config None: the loopback default) and the bus on it."""
         _check_identity(service, instance, site, role)
         if config is None:
@@ -307,7 +317,7 @@ class Bus:
         session = open_session(config, rendezvous=rendezvous)
         try:
             return cls(session, service, instance, site, heartbeat_period_s=heartbeat_period_s,
-                       role=role)
+                       role=role, announce=announce)
         except BaseException:
             session.close()
             raise
@@ -493,7 +503,8 @@ class Bus:
         for sub in subs:
             sub.close()
         try:
-            self._token.undeclare()
+            if self._token is not None:
+                self._token.undeclare()
         except zenoh.ZError:
             pass
         if self._owns_session:

@@ -195,10 +195,23 @@ def cmd_swap(args: argparse.Namespace) -> int:
                   f"({', '.join(alive) or 'none'}); a swap needs a primary and a standby",
                   file=sys.stderr)
             return 2
-        bus.publish("control", Control(service=args.service, command="swap",
-                                       to_instance=args.to or ""), service=args.service)
-        time.sleep(0.3)  # let the message leave before the session closes
-        print(f"asked {args.service} to hand over (instances alive: {', '.join(alive)})")
+        handover: list[Control] = []
+        bus.subscribe("control", lambda m, _k: handover.append(m) if m.command == "handover"
+                      else None, service=args.service)
+        deadline = time.monotonic() + args.timeout_s
+        while not handover and time.monotonic() < deadline:
+            # Repeated until the primary answers: the request may leave before every route
+            # is in place; the primary ignores repeats once it has announced the handover.
+            bus.publish("control", Control(service=args.service, command="swap",
+                                           to_instance=args.to or ""), service=args.service)
+            time.sleep(0.25)
+        if not handover:
+            print(f"rampguide: error: swap {args.service}: no primary answered within "
+                  f"{args.timeout_s:g} s (instances alive: {', '.join(alive)})", file=sys.stderr)
+            return 2
+        h = handover[0]
+        print(f"asked {args.service} to hand over: {h.from_instance} hands over to "
+              f"{h.to_instance} at cycle {h.at_cycle} (instances alive: {', '.join(alive)})")
     finally:
         bus.close()
     return 0
@@ -273,6 +286,8 @@ def build_parser() -> argparse.ArgumentParser:
     swap = sub.add_parser("swap", help="hot-swap: ask a service's primary to hand over")
     swap.add_argument("service", choices=("guidance",))
     swap.add_argument("--to", default=None, help="the standby instance to hand over to")
+    swap.add_argument("--timeout-s", type=float, default=10.0,
+                      help="how long to wait for the primary's answer")
     swap.add_argument("--site", type=Path, default=None)
     busmod.add_zenoh_args(swap)
     swap.set_defaults(func=cmd_swap)

@@ -65,18 +65,16 @@ def test_services_count_and_drop_malformed_messages_and_keep_serving():
                        service("services.rsu_gateway.main", hub, *sets)):
             assert wait_for(lambda: {("guidance", "a"), ("rsu_gateway", "1")}
                             <= set(bus.alive(timeout_s=0.3)), 20)
-            for k in keys:
-                for payload in bad_payloads:
-                    bus.session.put(k, zenoh.ZBytes(payload))
             cfg = config.load(overrides=SHORT)
 
             def poison(sim) -> None:
-                # While the twin runs: garbage on the keys the twin itself subscribes to.
+                # While the loop runs (every subscription is then in place): garbage on every
+                # key the services and the twin subscribe to.
                 if sim.k % 40 == 0:
                     for payload in bad_payloads:
-                        bus.session.put(topics.key("obu.instruction", site=site,
-                                                   vehicle="r.1"), zenoh.ZBytes(payload))
-                        bus.session.put(topics.key("guidance", site=site), zenoh.ZBytes(payload))
+                        for k in keys + [topics.key("obu.instruction", site=site,
+                                                    vehicle="r.1")]:
+                            bus.session.put(k, zenoh.ZBytes(payload))
 
             res = run_twin(cfg, 3, bus, lockstep=True, wait_s=3.0, on_cycle=poison)
             assert wait_for(lambda: bus.counters.get("decode_errors.obu.instruction", 0) >= 4,

@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.rate_hz > 0:
         log.error("--rate-hz must be positive, not %s", args.rate_hz)
         return 2
-    bus = service.open_bus(args, SERVICE, cfg)
+    bus = service.open_bus(args, SERVICE, cfg, announce=False)
     try:
         svc = DenoiseService(cfg, bus, gate_m=args.gate_m, lost_after_s=args.lost_after_s,
                              meas_std_m=args.meas_std_m)
@@ -88,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         bus.close()
         log.error("%s", err)
         return 2
+    bus.announce()  # alive once subscribed
     log.info("denoise %s started: fusing cam.tracks of every camera at %.1f Hz", args.instance,
              args.rate_hz)
     period = 1.0 / args.rate_hz

@@ -245,9 +245,10 @@ def main(argv: list[str] | None = None) -> int:
     if started is None:
         return 2
     cfg, stop = started
-    bus = service.open_bus(args, SERVICE, cfg, heartbeat_period_s=0.25)
+    bus = service.open_bus(args, SERVICE, cfg, heartbeat_period_s=0.25, announce=False)
     svc = GuidanceService(cfg, bus, standby=args.standby, takeover_after_s=args.takeover_after_s,
                           take_over=args.take_over)
+    bus.announce()  # alive once subscribed
     try:
         while not stop.wait(0.5):
             pass

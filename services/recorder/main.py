@@ -282,7 +282,8 @@ def run(args: argparse.Namespace) -> int:
             _log.error("%s", e)
             return 2
         try:
-            bus = RecorderBus.open(config, "recorder", args.instance, args.site)
+            bus = RecorderBus.open(config, "recorder", args.instance, args.site,
+                                   announce=False)
         except (ValueError, zenoh.ZError) as e:
             _log.error("cannot join the bus: %s", e)
             return 1
@@ -290,6 +291,7 @@ def run(args: argparse.Namespace) -> int:
         bus.extra_counters = recorder.counters
         try:
             recorder.start()
+            bus.announce()  # alive once subscribed: a peer seeing the token is being recorded
             _log.info("recording site %s into %s (rotate at %g MiB / %g s)", args.site,
                       args.out, args.rotate_mb, args.rotate_s)
             while not stop.wait(STATUS_INTERVAL_S):

@@ -59,8 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     if started is None:
         return 2
     cfg, stop = started
-    bus = service.open_bus(args, "rsu_gateway", cfg)
+    bus = service.open_bus(args, "rsu_gateway", cfg, announce=False)
     svc = GatewayService(bus, cfg.params["guidance.cycle_s"])
+    bus.announce()  # alive once subscribed
     try:
         while not stop.wait(0.1):
             svc.check_stale()
