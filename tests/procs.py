@@ -6,7 +6,9 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 
 from rampguide import config
@@ -49,3 +51,32 @@ def wait_for(pred, timeout_s: float) -> bool:
             return True
         time.sleep(0.05)
     return pred()
+
+
+def expect(pred: Callable[[], object], timeout_s: float = 5.0,
+           poke: Callable[[], object] | None = None, what: str = "condition") -> None:
+    """Poll pred until true or fail the test; poke (e.g. publish again) between polls, since a
+    subscription needs a moment to reach the other session."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        if poke is not None:
+            poke()
+        time.sleep(0.02)
+
+
+class Inbox:
+    """A thread-safe bus callback that records the (message, key) pairs it receives."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[object, str]] = []
+        self._lock = threading.Lock()
+
+    def __call__(self, msg: object, key: str) -> None:
+        with self._lock:
+            self.items.append((msg, key))
+
+    def snapshot(self) -> list[tuple[object, str]]:
+        with self._lock:
+            return list(self.items)

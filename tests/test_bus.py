@@ -9,7 +9,6 @@ import os
 import socket
 import threading
 import time
-from collections.abc import Callable
 
 import msgpack
 import pytest
@@ -19,46 +18,15 @@ from rampguide import bus as busmod
 from rampguide.bus import Bus, loopback_config, zenoh_config
 from schemas import messages as m
 from schemas import topics
+from tests.procs import Inbox, free_port
+from tests.procs import expect as wait_for
 
 SITE = "t1"
 TIMEOUT_S = 5.0
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
-def wait_for(pred: Callable[[], object], timeout_s: float = TIMEOUT_S,
-             poke: Callable[[], object] | None = None, what: str = "condition") -> None:
-    """Poll pred until true; poke (e.g. publish again) between polls, since a subscription
-    needs a moment to reach the other session."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        if pred():
-            return
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        if poke is not None:
-            poke()
-        time.sleep(0.02)
-
-
-class Inbox:
-    """A thread-safe callback that records what it receives."""
-
-    def __init__(self) -> None:
-        self.items: list[tuple[m.Message, str]] = []
-        self._lock = threading.Lock()
-
-    def __call__(self, msg: m.Message, key: str) -> None:
-        with self._lock:
-            self.items.append((msg, key))
-
-    def snapshot(self) -> list[tuple[m.Message, str]]:
-        with self._lock:
-            return list(self.items)
 
 
 def clock(t: float = 1.0) -> m.SimClock:

@@ -5,12 +5,10 @@ from __future__ import annotations
 import json
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import msgpack
@@ -25,6 +23,8 @@ from services.recorder import logtools, replay
 from services.recorder.core import LogWriter, schema_name
 from services.recorder.logtools import LogError, info, salvage
 from services.recorder.main import Recorder, RecorderBus
+from tests.procs import Inbox, free_port
+from tests.procs import expect as wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 SITE = "t1"
@@ -41,35 +41,8 @@ def track_key(camera: str) -> str:
     return topics.key("cam.tracks", site=SITE, camera=camera)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
-def wait_for(pred: Callable[[], object], timeout_s: float = TIMEOUT_S,
-             poke: Callable[[], object] | None = None, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        if poke is not None:
-            poke()
-        time.sleep(0.02)
-
-
-class Inbox:
-    def __init__(self) -> None:
-        self.items: list[tuple[m.Message, str]] = []
-        self._lock = threading.Lock()
-
-    def __call__(self, msg: m.Message, key: str) -> None:
-        with self._lock:
-            self.items.append((msg, key))
-
-    def snapshot(self) -> list[tuple[m.Message, str]]:
-        with self._lock:
-            return list(self.items)
 
 
 def stamped(msg: m.Message, seq: int, t_ns: int, source: str = "sim/1") -> bytes:
