@@ -189,7 +189,12 @@ def cmd_swap(args: argparse.Namespace) -> int:
     bus = busmod.Bus.open(busmod.zenoh_config(args), "operator", "swap", cfg.site.name,
                           heartbeat_period_s=None)
     try:
-        alive = [i for s, i in bus.alive(timeout_s=1.0, service=args.service)]
+        # A new session needs a moment to meet the others: look again until the deadline.
+        deadline = time.monotonic() + args.timeout_s
+        alive = [i for _s, i in bus.alive(timeout_s=1.0, service=args.service)]
+        while len(alive) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+            alive = [i for _s, i in bus.alive(timeout_s=0.5, service=args.service)]
         if len(alive) < 2:
             print(f"rampguide: error: swap {args.service}: {len(alive)} instance(s) alive "
                   f"({', '.join(alive) or 'none'}); a swap needs a primary and a standby",
