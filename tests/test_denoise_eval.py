@@ -1,0 +1,94 @@
+"""The denoising evaluation: end to end in quick mode, its data readers, its claims at 25 Hz.
+
+The 25 Hz claim is the reason the robust mode is the default: the paper's differentiated
+wavelet output has acceleration errors an order of magnitude above the signal, robust does not.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from services.denoise import evaluate as ev
+
+
+def test_quick_run_writes_outputs(tmp_path, capsys):
+    assert ev.main(["--quick", "--out", str(tmp_path)]) == 0
+    table = (tmp_path / "table.md").read_text()
+    for mode in ev.MODES:
+        assert f"| {mode} |" in table
+    assert "tuned on separate synthetic seeds" in table
+    data = json.loads((tmp_path / "metrics.json").read_text())
+    assert set(data["metrics"]) >= {"synthetic 25 Hz", "drone 10 Hz + noise"}
+    png = (tmp_path / "track_25hz.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert "| robust-streaming |" in capsys.readouterr().out
+
+
+def test_robust_beats_paper_at_25hz():
+    tracks = [tr for s in range(3) for tr in ev.synthetic_camera(s, 25.0, 2, 30.0)]
+    m = ev.evaluate_tracks(tracks, {}, modes=("paper", "robust"))
+    assert m["robust"]["accel_rmse_mps2"] * 20 <= m["paper"]["accel_rmse_mps2"]
+    assert m["robust"]["jerk_windows_pct"] < 5.0
+
+
+def test_synthetic_noise_model():
+    a, b = ev.synthetic_camera(4, 25.0, 2, 30.0)
+    err_a, err_b = a.z - a.pos, b.z - b.pos
+    assert 1.5 < np.max(np.abs(err_a)) < 5.0  # outliers of 2-4 m on top of the noise
+    assert np.max(np.diff(a.t)) >= 0.5 - 1e-9  # a dropout
+    common, ia, ib = np.intersect1d(a.t, b.t, return_indices=True)
+    # shared shake: the two tracks' errors correlate although their white noise does not
+    assert np.corrcoef(err_a[ia], err_b[ib])[0, 1] > 0.05
+
+
+def test_drone_csv_read():
+    tracks = ev.load_drone()
+    assert len(tracks) > 10
+    for tr in tracks:
+        assert tr.pos[-1] - tr.pos[0] > 0
+        assert np.all(np.diff(tr.t) > 0)
+        assert len(tr.speed) == len(tr.t)
+
+
+def test_pixel_boxes_frame_segmentation(tmp_path):
+    # the first 17 rows of the real file are one frame, vehicle 4753 opens the second
+    ids = [ln.split(",")[0] for ln in ev.HIGHSIM_CSV.read_text().splitlines()[1:41]]
+    frames = ev.segment_frames(ids)
+    assert list(frames[:17]) == [0] * 17 and frames[17] == 1
+    assert ids[17] == ids[0] == "4753"
+    f = tmp_path / "boxes.csv"
+    body = ["1,10,100,5,40", "2,10,300,5,40", "1,10,102,5,40", "1,10,104,5,40",
+            "2,10,303,5,40", "3,10,500,5,40"]
+    assert list(ev.segment_frames([r.split(",")[0] for r in body])) == [0, 0, 1, 2, 2, 2]
+    f.write_text("vehicle ID,pixel location x,pixel location y,Pixel width,Pixel length\n"
+                 + "\n".join(body) + "\n")
+    tracks, info = ev.load_highsim(f, min_samples=2)
+    assert info["n_frames"] == 3
+    by_name = {tr.name: tr for tr in tracks}
+    np.testing.assert_allclose(by_name["highsim-1"].t, [0, 1 / 30, 2 / 30])
+
+
+def test_real_pixel_boxes_loaded():
+    tracks, info = ev.load_highsim()
+    assert info["n_rows"] == 22256
+    assert info["n_frames"] > 1000
+    assert tracks and all(tr.z[-1] > 0 for tr in tracks)
+
+
+@pytest.mark.parametrize("flag", ["--drone-csv", "--highsim-csv"])
+def test_missing_file_clear_error(tmp_path, capsys, flag):
+    missing = tmp_path / "nope.csv"
+    assert ev.main(["--quick", "--out", str(tmp_path), flag, str(missing)]) == 2
+    err = capsys.readouterr().err
+    assert str(missing) in err and "Traceback" not in err
+
+
+def test_bad_file_clear_error(tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("track_id,timestamp_ms,x,y,vx,vy\n1,100,abc,0,0,0\n")
+    assert ev.main(["--quick", "--out", str(tmp_path), "--drone-csv", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "row 2" in err
