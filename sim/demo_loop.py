@@ -125,6 +125,8 @@ def report_closed_loop(res: dict[str, Any], cfg: config.Config) -> None:
           f"{base.fuel_g / base.set_size:.1f} g/veh baseline: saving {saving:+.1%}; "
           f"{res['advised_vehicles']} vehicles advised, {res['collisions']} collisions, "
           f"{res['missed_cycles']} cycles without advice in time")
+    print("  (one seed, and equal to the in-process guided arm of that seed; part 2 shows the "
+          "spread over seeds)")
     print(f"  MCAP log of the run: {res['recording']}  (rampguide log info FILE; "
           f"rampguide replay FILE)")
     print(f"  service logs: {res['log_dir']}\n")

@@ -216,8 +216,9 @@ def load_highsim(path: Path = HIGHSIM_CSV, fps: float = HIGHSIM_FPS,
 
     Box length shrinks with image y (oblique view), so one constant m/px would fake a steady
     deceleration; the scale is CAR_LENGTH_M over a line of box length against pixel y, fitted
-    to the median box length of ten y bins (medians, so trucks do not inflate the car scale). Position is the path length of the pixel centres times that
-    scale; lateral pixel noise makes a path length grow, so distances are biased slightly high.
+    to the median box length of ten y bins (medians, so trucks do not inflate the car scale).
+    Position is the path length of the pixel centres times that scale; lateral pixel noise
+    makes a path length grow, so distances are biased slightly high.
     """
     cols = ["vehicle ID", "pixel location x", "pixel location y", "Pixel length"]
     rows = _read_rows(path, cols)
@@ -308,10 +309,16 @@ def run_mode(track: Track, mode: str, params: dict):
 
 
 def jerk_windows(t: np.ndarray, jerk: np.ndarray) -> tuple[int, int]:
-    """(windows with more than one jerk sign change, windows) over consecutive 1-s windows."""
+    """(windows with more than one jerk sign change, windows) over consecutive 1-s windows.
+
+    Only whole windows count: the track's last partial second is dropped, since a fraction
+    of a window is not Punzo et al.'s 1-s test (a window with a dropout still counts).
+    """
     flagged = total = 0
-    w = np.floor((t - t[0])).astype(int)
+    w = np.floor(t - t[0]).astype(int)
     for k in np.unique(w):
+        if t[0] + k + 1.0 > t[-1] + 1e-9:
+            continue
         j = jerk[w == k]
         if len(j) < 3:
             continue
