@@ -118,7 +118,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     except ValueError:
         raise ConfigError("--key-values and --ramp-values take numbers separated by "
                           "commas") from None
-    config.param_keys()  # the key is checked by with_overrides below
     rows = calibrate(cfg, args.key, key_values, ramp_values, args.seeds,
                      args.workers or workers_default())
     text = markdown(rows, args.key, cfg.params["sim.mainline_vph"])

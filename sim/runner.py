@@ -132,8 +132,8 @@ def sumo_command(cfg: Config, prep: _Prepared, seed: int) -> list[str]:
 def run_arm(cfg: Config, seed: int, guided: bool, *, prepared: _Prepared | None = None,
             backend: str = "libsumo", workdir: Path | None = None,
             trace: dict[str, list[tuple[float, float, float]]] | None = None) -> ArmResult:
-    """Run one arm. `trace`, when given, collects (time, station-like position, speed) of every
-    vehicle per step, for tests and plots."""
+    """Run one arm. `trace`, when given, collects (time, road, position on it, speed, lane) of
+    every vehicle of the measured set at every step, for tests and plots."""
     if backend == "libsumo":
         import libsumo as traci
     elif backend == "traci":

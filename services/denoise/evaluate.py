@@ -112,13 +112,16 @@ def camera_shake(rng: np.random.Generator, n: int, rate_hz: float, std_m: float 
     return out
 
 
-def synthetic_camera(seed: int, rate_hz: float, n_tracks: int = 3,
-                     duration_s: float = 40.0) -> list[Track]:
-    """Tracks of one camera: truth + 0.3 m noise + shared shake + 2-4 m outliers + dropouts."""
+def synthetic_camera(seed: int, rate_hz: float, n_tracks: int = 3, duration_s: float = 40.0,
+                     shake_std_m: float = 0.2) -> list[Track]:
+    """Tracks of one camera: truth + 0.3 m noise + shared shake + 2-4 m outliers + dropouts.
+
+    shake_std_m = 0 leaves the per-track noise only (the same random draws otherwise).
+    """
     rng = np.random.default_rng([seed, int(rate_hz)])
     n = int(duration_s * rate_hz) + 1
     t = np.arange(n) / rate_hz
-    shake = camera_shake(rng, n, rate_hz)
+    shake = camera_shake(rng, n, rate_hz, std_m=shake_std_m)
     tracks = []
     for i in range(n_tracks):
         fine, x, v, a, _ = _truth_profile(rng, duration_s)
