@@ -226,7 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="rampguide",
         description="Roadside speed guidance for on-ramp merging (Ji et al.) and its evaluation.",
         epilog="programs with options of their own (rampguide NAME --help): "
-               + "; ".join(f"{n}: {d}" for n, (_, d) in PROGRAMS.items()))
+               + "; ".join(f"{n}: {d}" for n, (_, d) in PROGRAMS.items())
+               + "; eval denoise: the denoising modes on synthetic and real trajectories")
     sub = parser.add_subparsers(dest="command", required=True)
 
     demo = sub.add_parser("demo", help="the closed loop on this machine (deploy/dataflow.toml) "
@@ -308,6 +309,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:2] == ["eval", "denoise"]:
+        from services.denoise import evaluate
+
+        return int(evaluate.main(argv[2:]) or 0)
     if argv and argv[0] in PROGRAMS:
         import importlib
 

@@ -27,10 +27,27 @@ def test_quick_run_writes_outputs(tmp_path, capsys):
     assert "| robust-streaming |" in capsys.readouterr().out
 
 
+def _metrics_25hz(seeds, shake_std_m=0.2):
+    tracks = [tr for s in seeds for tr in ev.synthetic_camera(s, 25.0, 3, 40.0, shake_std_m)]
+    return ev.evaluate_tracks(tracks, {}, modes=("paper", "robust"))
+
+
 def test_robust_beats_paper_at_25hz():
-    tracks = [tr for s in range(3) for tr in ev.synthetic_camera(s, 25.0, 2, 30.0)]
-    m = ev.evaluate_tracks(tracks, {}, modes=("paper", "robust"))
+    m = _metrics_25hz(range(3))
     assert m["robust"]["accel_rmse_mps2"] * 20 <= m["paper"]["accel_rmse_mps2"]
+    assert m["paper"]["jerk_windows_pct"] > 90.0
+
+
+def test_robust_jerk_windows_without_shake():
+    m = _metrics_25hz(range(5), shake_std_m=0.0)
+    assert m["robust"]["jerk_windows_pct"] < 5.0
+
+
+@pytest.mark.xfail(strict=True, reason="with 0.2 m / 0.3 s shared camera shake, robust at its "
+                   "default q = 0.5 partly follows the shake: 4.5 % of windows over the 20 "
+                   "evaluation seeds, 6.2 % on seeds 5-9 (docs/DENOISE.md)")
+def test_robust_jerk_windows_with_shake():
+    m = _metrics_25hz(range(5, 10))
     assert m["robust"]["jerk_windows_pct"] < 5.0
 
 
