@@ -43,10 +43,8 @@ def test_robust_jerk_windows_without_shake():
     assert m["robust"]["jerk_windows_pct"] < 5.0
 
 
-@pytest.mark.xfail(strict=True, reason="with 0.2 m / 0.3 s shared camera shake, robust at its "
-                   "default q = 0.5 partly follows the shake: 4.5 % of windows over the 20 "
-                   "evaluation seeds, 6.2 % on seeds 5-9 (docs/DENOISE.md)")
 def test_robust_jerk_windows_with_shake():
+    # With the camera-wide shake (0.2 m): q 0.5 gave 6.2 % on these seeds, the default 0.2 1.8 %.
     m = _metrics_25hz(range(5, 10))
     assert m["robust"]["jerk_windows_pct"] < 5.0
 

@@ -455,7 +455,13 @@ def denoise_kalman_rts(t_s, x_m, *, q: float = 0.5, meas_std_m: float = 0.3,
                    init_accel_std_mps2=init_accel_std_mps2, t_eval_s=t_eval_s)
 
 
-def denoise_robust(t_s, x_m, *, gate: float = 16.0, reinit_after: int = 5, q: float = 0.5,
+# robust's process noise: the value the evaluation's tuning picks for the kalman_rts anchor at
+# 25 and 30 Hz on its tuning seeds (services/denoise/evaluate.py); with q 0.5 robust partly
+# followed a camera-wide shake (more than 5 % of 1-s windows with two jerk sign changes).
+ROBUST_Q = 0.2
+
+
+def denoise_robust(t_s, x_m, *, gate: float = 16.0, reinit_after: int = 5, q: float = ROBUST_Q,
                    meas_std_m: float = 0.3, init_speed_std_mps: float = 30.0,
                    init_accel_std_mps2: float = 3.0, t_eval_s=None) -> Estimate:
     """kalman_rts with outlier rejection: the proposed default.
@@ -490,7 +496,7 @@ class FixedLagSmoother:
     def __init__(self, lag_s: float = 0.5, **params):
         if not (lag_s >= 0 and math.isfinite(lag_s)):
             raise DenoiseInputError(f"lag_s must be finite and >= 0, got {lag_s}")
-        p = dict(_KALMAN_DEFAULTS, gate=16.0, reinit_after=5)
+        p = dict(_KALMAN_DEFAULTS, q=ROBUST_Q, gate=16.0, reinit_after=5)
         unknown = set(params) - set(p)
         if unknown:
             raise TypeError(f"unknown FixedLagSmoother parameters: {sorted(unknown)}")

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.denoise.core import DenoiseInputError, FixedLagSmoother, denoise
+from services.denoise.core import ROBUST_Q, DenoiseInputError, FixedLagSmoother, denoise
 
 REPO = Path(__file__).resolve().parents[2]
 DATA = REPO.parent / "shared" / "data" / "trajectories"
@@ -515,7 +515,8 @@ def run(n_seeds: int = 20, out: Path = Path("out/eval/denoise"), quick: bool = F
               + "; ".join(f"{r:g} Hz savgol window {p['savgol']['window']} order "
                           f"{p['savgol']['order']}, kalman_rts q {p['kalman_rts']['q']}"
                           for r, p in params.items())
-              + ". robust and robust-streaming use their defaults (q 0.5, gate 16). Drone runs "
+              + f". robust and robust-streaming use their defaults (q {ROBUST_Q:g}, gate 16). "
+              "Drone runs "
               "with the 10 Hz parameters, HIGH-SIM with the 30 Hz ones (positions in m under "
               f"an assumed scale: {CAR_LENGTH_M} m per fitted box length). RMSEs pooled over "
               "samples; max |jerk|, consistency and CPU are medians over tracks.")
