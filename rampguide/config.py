@@ -160,6 +160,14 @@ PARAM_KEYS: tuple[Key, ...] = (
     Key("sim.ramp.lc_assertive", float,
         "ramp drivers' lcAssertive: willingness to accept small gaps (SUMO default 1)", 0.1, 10),
     Key("sim.hard_brake_mps2", float, "a deceleration beyond this counts as hard braking", 1, 10),
+    Key("sim.perception.pos_noise_m", float,
+        "guided arm: std of the camera's position noise added to the true station, m "
+        "(0: guidance sees ground truth)", 0, 5),
+    Key("sim.perception.outlier_rate", float,
+        "guided arm: probability per sample of a 2-4 m position outlier", 0, 0.5),
+    Key("sim.perception.denoise", str,
+        "guided arm: denoising mode between the noisy camera and guidance ('none': raw "
+        "positions, speed by differencing)", choices=("none", "paper", "kalman_rts", "robust")),
 )
 
 _SITE_INDEX = {k.name: k for k in SITE_KEYS}

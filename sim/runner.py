@@ -160,10 +160,19 @@ def _loop(traci: Any, tc: Any, cfg: Config, guided: bool, prep: _Prepared, seed:
     sim = ArmSim(traci, tc, cfg, prep.trips, VehicleRecord, trace)
     gparams = GuidanceParams.from_config(cfg.params, cfg.site.mainline_speed_limit_mps)
     memory: dict[str, str | None] = {}
+    perception = None
+    if guided and (cfg.params["sim.perception.pos_noise_m"] > 0
+                   or cfg.params["sim.perception.outlier_rate"] > 0):
+        from sim.perceived import Perception
+
+        perception = Perception(cfg, seed)
     while not sim.done():
         sim.step()
-        if guided and sim.cycle_due():
-            g = advise(sim.snapshot(), sim.geo, gparams, memory)
+        due = guided and sim.cycle_due()
+        seen = (perception.observe(sim.snapshot(), sim.t, estimate=due)
+                if perception is not None else None)
+        if due:
+            g = advise(seen if seen is not None else sim.snapshot(), sim.geo, gparams, memory)
             memory = g.memory
             for a in g.advice:
                 sim.apply(a.vehicle_id, a.speed_mps, gparams.cycle_s)
