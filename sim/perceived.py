@@ -1,0 +1,148 @@
+"""Perceived trajectories for the guided arm: ground truth seen through a camera noise model and
+then a denoising mode, so the evaluation can measure what denoising is worth to guidance.
+
+Noise model, per vehicle and per simulation step: the station (m, 0 at the gore) plus Gaussian
+noise of std ``sim.perception.pos_noise_m``, and with probability ``sim.perception.outlier_rate``
+an outlier of 2-4 m (either sign) on top, as when a detection box jumps to a neighbour. The
+random stream is seeded with the run's seed.
+
+Estimate at the current time, mode ``sim.perception.denoise``:
+  none        the raw noisy position; speed by differencing the last two noisy samples and
+              acceleration by differencing the last two such speeds;
+  paper, kalman_rts, robust
+              the offline denoiser (services/denoise/core.py) run on the vehicle's noisy
+              history so far (at most the last HISTORY_S); its last sample is the estimate.
+              The Kalman modes are told the camera's noise (meas_std_m = pos_noise_m). The
+              paper's wavelet needs 5 * 2**level samples; its level is lowered to what the
+              history holds (at most the paper's 3).
+While a track is too short for the mode (a vehicle just detected), the none estimate is used, and
+with a single sample the speed is the detector's (true) speed and acceleration 0.
+
+A vehicle stays on its true road part and lane: the estimated station is converted back to a
+distance along that part and clamped inside it. With no noise at all observe() returns the
+snapshot unchanged (the same objects), so default runs are bit-identical to runs without it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import deque
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from rampguide.config import Config
+from services.denoise.core import DenoiseInputError, denoise
+from services.guidance.core import Geometry, Part, VehicleState
+from sim.arm import geometry
+
+HISTORY_S = 10.0
+OUTLIER_MIN_M = 2.0
+OUTLIER_MAX_M = 4.0
+MODES = ("none", "paper", "kalman_rts", "robust")
+_PAPER_MAX_LEVEL = 3
+_PAPER_DEC_LEN = 6  # db3
+
+
+def _part_offset(geo: Geometry, part: Part) -> float:
+    """distance_m - station on `part` (the inverse of Geometry.station)."""
+    if part is Part.MAINLINE:
+        return geo.upstream_length_m
+    if part is Part.R1:
+        return geo.r1_length_m + geo.r2_length_m
+    if part is Part.R2:
+        return geo.r2_length_m
+    return 0.0
+
+
+class Perception:
+    """Per-vehicle noisy station history and its denoised estimate (see the module doc)."""
+
+    def __init__(self, cfg: Config, seed: int) -> None:
+        p = cfg.params
+        self.pos_noise_m = float(p["sim.perception.pos_noise_m"])
+        self.outlier_rate = float(p["sim.perception.outlier_rate"])
+        self.mode = p["sim.perception.denoise"]
+        if self.mode not in MODES:
+            raise ValueError(f"unknown perception denoise mode {self.mode!r}; one of {MODES}")
+        self.geo = geometry(cfg)
+        self.active = self.pos_noise_m > 0 or self.outlier_rate > 0
+        self.rng = np.random.default_rng(seed)
+        self.history: dict[str, deque[tuple[float, float]]] = {}
+
+    def _noisy(self, station: float) -> float:
+        z = station
+        if self.pos_noise_m > 0:
+            z += float(self.rng.normal(0.0, self.pos_noise_m))
+        if self.outlier_rate > 0 and self.rng.random() < self.outlier_rate:
+            size = float(self.rng.uniform(OUTLIER_MIN_M, OUTLIER_MAX_M))
+            z += size if self.rng.random() < 0.5 else -size
+        return z
+
+    def observe(self, snapshot: Sequence[VehicleState], t_s: float, *,
+                estimate: bool = True) -> list[VehicleState]:
+        """Add one noisy sample per vehicle at time t_s and return the snapshot with position,
+        speed and acceleration replaced by the current estimate (estimate=False: only record
+        the samples and return an empty list, for steps where nobody reads the estimate)."""
+        if not self.active:
+            return list(snapshot)
+        seen: set[str] = set()
+        out: list[VehicleState] = []
+        for v in snapshot:
+            seen.add(v.vehicle_id)
+            hist = self.history.setdefault(v.vehicle_id, deque())
+            hist.append((t_s, self._noisy(self.geo.station(v))))
+            while hist and hist[0][0] < t_s - HISTORY_S:
+                hist.popleft()
+            if not estimate:
+                continue
+            x, speed, accel = self._estimate(hist, v)
+            offset = _part_offset(self.geo, v.part)
+            dist = max(0.0, min(x + offset, self.geo.part_length(v.part)))
+            out.append(dataclasses.replace(v, distance_m=dist, speed_mps=max(speed, 0.0),
+                                           accel_mps2=accel))
+        for vid in [vid for vid in self.history if vid not in seen]:
+            del self.history[vid]
+        return out
+
+    def _estimate(self, hist: deque[tuple[float, float]],
+                  truth: VehicleState) -> tuple[float, float, float]:
+        n = len(hist)
+        if self.mode != "none" and n >= 3:
+            t = np.fromiter((s[0] for s in hist), float, n)
+            x = np.fromiter((s[1] for s in hist), float, n)
+            est = self._denoise(t, x)
+            if est is not None:
+                return (float(est.pos_m[-1]), float(est.speed_mps[-1]),
+                        float(est.accel_mps2[-1]))
+        return self._raw(hist, truth)
+
+    def _denoise(self, t: np.ndarray, x: np.ndarray) -> Any:
+        params: dict[str, Any] = {}
+        if self.mode == "paper":
+            level = min(_PAPER_MAX_LEVEL, int(math.floor(math.log2(len(x) / (_PAPER_DEC_LEN - 1)))))
+            if level < 1:
+                return None
+            params["level"] = level
+        elif self.pos_noise_m > 0:
+            params["meas_std_m"] = self.pos_noise_m
+        try:
+            return denoise(t, x, self.mode, **params)
+        except DenoiseInputError:
+            return None
+
+    @staticmethod
+    def _raw(hist: deque[tuple[float, float]], truth: VehicleState) -> tuple[float, float, float]:
+        n = len(hist)
+        t2, x2 = hist[-1]
+        if n < 2:
+            return x2, truth.speed_mps, 0.0
+        t1, x1 = hist[-2]
+        v2 = (x2 - x1) / (t2 - t1)
+        if n < 3:
+            return x2, v2, 0.0
+        t0, x0 = hist[-3]
+        v1 = (x1 - x0) / (t1 - t0)
+        return x2, v2, (v2 - v1) / (t2 - t1)
