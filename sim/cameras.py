@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import tempfile
 import threading
 import time
 from collections.abc import Sequence
@@ -157,11 +156,8 @@ def run_cameras(cfg: config.Config, seed: int, bus: busmod.Bus, n_cameras: int, 
                 stop: threading.Event | None = None) -> dict[str, Any]:
     """Run one arm, publishing camera tracks every step. Returns the ground truth: per step,
     [vehicle_id, part, distance_m, lane, station_m, speed_mps] of every vehicle in coverage."""
-    import libsumo as traci
-    from traci import constants as tc
-
-    from sim.arm import ArmSim, geometry
-    from sim.runner import VehicleRecord, _Prepared, sumo_command
+    from sim.arm import geometry
+    from sim.runner import open_arm
 
     stop = stop or threading.Event()
     geo = geometry(cfg)
@@ -173,35 +169,29 @@ def run_cameras(cfg: config.Config, seed: int, bus: busmod.Bus, n_cameras: int, 
     base_ns = time.time_ns() // cycle_ns * cycle_ns
     steps: list[dict[str, Any]] = []
     published = 0
-    with tempfile.TemporaryDirectory(prefix="rampguide-cameras-") as tmp:
-        prep = _Prepared(cfg, seed, Path(tmp))
-        traci.start(sumo_command(cfg, prep, seed))
-        try:
-            sim = ArmSim(traci, tc, cfg, prep.trips, VehicleRecord)
-            wall0 = time.monotonic()
-            while not sim.done() and not stop.is_set() and (max_steps is None
-                                                            or sim.k < max_steps):
-                sim.step()
-                now_ns = base_ns + round(sim.t * 1e9)
-                snapshot = sim.snapshot()
-                if sim.cycle_due():
-                    bus.publish("sim.clock", SimClock(t_ns=now_ns, sim_time_s=sim.t,
-                                                      real_time_factor=real_time_factor))
-                publish_cameras(bus, sources, snapshot, sim.k, now_ns)
-                published += len(sources)
-                truth = []
-                for v in snapshot:
-                    s = geo.station(v)
-                    if lo <= s <= hi:
-                        truth.append([v.vehicle_id, v.part.value, round(v.distance_m, 3),
-                                      v.lane, round(s, 3), round(v.speed_mps, 3)])
-                steps.append({"k": sim.k, "t_s": sim.t, "t_ns": now_ns, "vehicles": truth})
-                if real_time_factor > 0:
-                    ahead = sim.t / real_time_factor - (time.monotonic() - wall0)
-                    if ahead > 0:
-                        time.sleep(ahead)
-        finally:
-            traci.close()
+    with open_arm(cfg, seed) as sim:
+        wall0 = time.monotonic()
+        while not sim.done() and not stop.is_set() and (max_steps is None
+                                                        or sim.k < max_steps):
+            sim.step()
+            now_ns = base_ns + round(sim.t * 1e9)
+            snapshot = sim.snapshot()
+            if sim.cycle_due():
+                bus.publish("sim.clock", SimClock(t_ns=now_ns, sim_time_s=sim.t,
+                                                  real_time_factor=real_time_factor))
+            publish_cameras(bus, sources, snapshot, sim.k, now_ns)
+            published += len(sources)
+            truth = []
+            for v in snapshot:
+                s = geo.station(v)
+                if lo <= s <= hi:
+                    truth.append([v.vehicle_id, v.part.value, round(v.distance_m, 3),
+                                  v.lane, round(s, 3), round(v.speed_mps, 3)])
+            steps.append({"k": sim.k, "t_s": sim.t, "t_ns": now_ns, "vehicles": truth})
+            if real_time_factor > 0:
+                ahead = sim.t / real_time_factor - (time.monotonic() - wall0)
+                if ahead > 0:
+                    time.sleep(ahead)
     return {
         "seed": seed,
         "base_ns": base_ns,

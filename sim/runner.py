@@ -18,6 +18,8 @@ import dataclasses
 import math
 import subprocess
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -129,11 +131,12 @@ def sumo_command(cfg: Config, prep: _Prepared, seed: int) -> list[str]:
             "--end", str(t_max + 1)]
 
 
-def run_arm(cfg: Config, seed: int, guided: bool, *, prepared: _Prepared | None = None,
-            backend: str = "libsumo", workdir: Path | None = None,
-            trace: dict[str, list[tuple[float, float, float]]] | None = None) -> ArmResult:
-    """Run one arm. `trace`, when given, collects (time, road, position on it, speed, lane) of
-    every vehicle of the measured set at every step, for tests and plots."""
+@contextmanager
+def open_arm(cfg: Config, seed: int, *, prepared: _Prepared | None = None,
+             backend: str = "libsumo", workdir: Path | None = None,
+             trace: dict[str, list[tuple[Any, ...]]] | None = None) -> Iterator[ArmSim]:
+    """A running SUMO arm of one seed (network, demand, SUMO started; closed on exit): what the
+    in-process evaluation, the digital twin and the camera sources all step."""
     if backend == "libsumo":
         import libsumo as traci
     elif backend == "traci":
@@ -148,16 +151,29 @@ def run_arm(cfg: Config, seed: int, guided: bool, *, prepared: _Prepared | None 
         prep = prepared or _Prepared(cfg, seed, folder)
         traci.start(sumo_command(cfg, prep, seed))
         try:
-            return _loop(traci, tc, cfg, guided, prep, seed, trace)
+            yield ArmSim(traci, tc, cfg, prep.trips, VehicleRecord, trace)
         finally:
             traci.close()
 
 
-def _loop(traci: Any, tc: Any, cfg: Config, guided: bool, prep: _Prepared, seed: int,
-          trace: dict[str, list[tuple[Any, ...]]] | None) -> ArmResult:
+def summarise_arm(sim: ArmSim, cfg: Config, seed: int, guided: bool) -> ArmResult:
+    return _summarise(cfg, seed, guided, sim.records, sim.in_set, sim.collisions, sim.teleports,
+                      sim.queue_samples, sim.advice_count, sim.t, sim.vehicle_steps, sim.geo)
+
+
+def run_arm(cfg: Config, seed: int, guided: bool, *, prepared: _Prepared | None = None,
+            backend: str = "libsumo", workdir: Path | None = None,
+            trace: dict[str, list[tuple[Any, ...]]] | None = None) -> ArmResult:
+    """Run one arm. `trace`, when given, collects (time, road, position on it, speed, lane) of
+    every vehicle of the measured set at every step, for tests and plots."""
+    with open_arm(cfg, seed, prepared=prepared, backend=backend, workdir=workdir,
+                  trace=trace) as sim:
+        return _loop(sim, cfg, guided, seed)
+
+
+def _loop(sim: ArmSim, cfg: Config, guided: bool, seed: int) -> ArmResult:
     """The in-process arm: every guidance cycle the guidance core advises on the snapshot and
     the advised drivers follow it in the same step (sim/twin.py does the same over the bus)."""
-    sim = ArmSim(traci, tc, cfg, prep.trips, VehicleRecord, trace)
     gparams = GuidanceParams.from_config(cfg.params, cfg.site.mainline_speed_limit_mps)
     memory: dict[str, str | None] = {}
     perception = None
@@ -176,9 +192,7 @@ def _loop(traci: Any, tc: Any, cfg: Config, guided: bool, prep: _Prepared, seed:
             memory = g.memory
             for a in g.advice:
                 sim.apply(a.vehicle_id, a.speed_mps, gparams.cycle_s)
-    return _summarise(cfg, seed, guided, sim.records, sim.in_set, sim.collisions,
-                      sim.teleports, sim.queue_samples, sim.advice_count, sim.t,
-                      sim.vehicle_steps, sim.geo)
+    return summarise_arm(sim, cfg, seed, guided)
 
 
 def _free_flow_s(rec: VehicleRecord, cfg: Config) -> float:

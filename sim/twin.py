@@ -22,7 +22,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -33,7 +32,6 @@ import numpy as np
 from rampguide import bus as busmod
 from rampguide import config, service
 from schemas.messages import Guidance, ObuInstruction, SimClock, Trajectories, Trajectory
-from sim.arm import ArmSim
 
 log = logging.getLogger("rampguide.twin")
 
@@ -101,10 +99,7 @@ def run_twin(cfg: config.Config, seed: int, bus: busmod.Bus, *, lockstep: bool =
              wait_s: float = 2.0, real_time_factor: float = 0.0, apply_advice: bool = True,
              pos_noise_m: float = 0.0, speed_noise_mps: float = 0.0, dropout: float = 0.0,
              stop: threading.Event | None = None, on_cycle: Any = None) -> dict[str, Any]:
-    import libsumo as traci
-    from traci import constants as tc
-
-    from sim.runner import VehicleRecord, _Prepared, _summarise, sumo_command
+    from sim.runner import open_arm, summarise_arm
 
     inbox = _Inbox()
     subs = [bus.subscribe("obu.instruction", inbox.on_instruction, vehicle=None)]
@@ -117,11 +112,8 @@ def run_twin(cfg: config.Config, seed: int, bus: busmod.Bus, *, lockstep: bool =
     noisy = pos_noise_m > 0 or speed_noise_mps > 0 or dropout > 0
     rng = np.random.default_rng([seed, 99]) if noisy else None
     missed = 0
-    with tempfile.TemporaryDirectory(prefix="rampguide-twin-") as tmp:
-        prep = _Prepared(cfg, seed, Path(tmp))
-        traci.start(sumo_command(cfg, prep, seed))
-        try:
-            sim = ArmSim(traci, tc, cfg, prep.trips, VehicleRecord)
+    try:
+        with open_arm(cfg, seed) as sim:
             wall0 = time.monotonic()
             while not sim.done() and not stop.is_set():
                 sim.step()
@@ -146,13 +138,10 @@ def run_twin(cfg: config.Config, seed: int, bus: busmod.Bus, *, lockstep: bool =
                     ahead = sim.t / real_time_factor - (time.monotonic() - wall0)
                     if ahead > 0:
                         time.sleep(ahead)
-            res = _summarise(cfg, seed, apply_advice, sim.records, sim.in_set, sim.collisions,
-                             sim.teleports, sim.queue_samples, sim.advice_count, sim.t,
-                             sim.vehicle_steps, sim.geo)
-        finally:
-            traci.close()
-            for s in subs:
-                s.close()
+            res = summarise_arm(sim, cfg, seed, apply_advice)
+    finally:
+        for s in subs:
+            s.close()
     out = res.as_dict()
     out["missed_cycles"] = missed
     out["stopped_early"] = stop.is_set()
