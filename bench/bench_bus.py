@@ -159,7 +159,7 @@ def closed_loop(n_vehicles: int, cycles: int) -> dict[str, float]:
                                f"tcp/127.0.0.1:{hub}", *sets], cwd=config.ROOT,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
              for mod in ("services.guidance.main", "services.rsu_gateway.main")]
-    bus = busmod.Bus.open(busmod.loopback_config(hub), "twin", "bench", SITE.name,
+    bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "twin", "bench", SITE.name,
                           heartbeat_period_s=None)
     expected: dict[int, int] = {}
     got: dict[int, int] = {}

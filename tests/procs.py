@@ -1,4 +1,9 @@
-"""Real service processes on loopback for tests: free ports, start, stop, bounded waits."""
+"""Real service processes on loopback for tests: free ports, start, stop, bounded waits.
+
+Each test's own bus session is the hub every service process connects to, opened in router
+mode, so that messages between two services are forwarded by the hub whether or not their
+direct (gossip) link has formed yet: under a loaded machine that can take longer than a test
+should wait."""
 
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ SHORT = ["sim.warmup_s=30", "sim.window_s=60", "sim.drain_max_s=200", "sim.ramp_
 def test_closed_loop_over_the_bus_equals_the_in_process_evaluation():
     hub = free_port()
     sets = [a for s in SHORT for a in ("--set", s)]
-    bus = busmod.Bus.open(busmod.loopback_config(hub), "twin", "test",
+    bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "twin", "test",
                           config.load().site.name, heartbeat_period_s=None)
     try:
         with processes(service("services.guidance.main", hub, *sets),
@@ -51,7 +51,7 @@ def test_services_count_and_drop_malformed_messages_and_keep_serving():
     hub = free_port()
     sets = [a for s in SHORT for a in ("--set", s)]
     site = config.load().site.name
-    bus = busmod.Bus.open(busmod.loopback_config(hub), "twin", "test", site,
+    bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "twin", "test", site,
                           heartbeat_period_s=None)
     beats: dict[str, Heartbeat] = {}
     bus.subscribe("health", lambda m, _k: beats.__setitem__(m.service, m), service=None,

@@ -100,7 +100,7 @@ def test_deploy_file_closed_loop_then_recorded_advice_replays_identically(tmp_pa
     _write_dataflow(flow, flow_path)
 
     site = config.load().site.name
-    watcher = busmod.Bus.open(busmod.loopback_config(hub), "test", "watch", site,
+    watcher = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "test", "watch", site,
                               heartbeat_period_s=None)
     seen_instr = []
     watcher.subscribe("obu.instruction", lambda m, _k: seen_instr.append(m), vehicle=None)
@@ -133,7 +133,7 @@ def test_deploy_file_closed_loop_then_recorded_advice_replays_identically(tmp_pa
 
     # Process replay: a fresh guidance instance fed the recorded trajectories.
     hub2 = free_port()
-    bus = busmod.Bus.open(busmod.loopback_config(hub2), "replay", "test", site,
+    bus = busmod.Bus.open(busmod.loopback_config(hub2, mode="router"), "replay", "test", site,
                           heartbeat_period_s=None)
     got: list[Guidance] = []
     lock = threading.Lock()

@@ -189,7 +189,7 @@ def test_three_cameras_fused_over_the_bus_match_the_ground_truth(tmp_path):
     hub = free_port()
     sets = [a for s in SHORT for a in ("--set", s)]
     site = config.load().site.name
-    bus = busmod.Bus.open(busmod.loopback_config(hub), "test", "fusion", site,
+    bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "test", "fusion", site,
                           heartbeat_period_s=None)
     got: list[Trajectories] = []
     lock = threading.Lock()

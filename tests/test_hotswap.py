@@ -24,7 +24,10 @@ class Feeder:
     """Publishes a small scene every cycle and records every Guidance (cycle -> sources)."""
 
     def __init__(self, hub: int) -> None:
-        self.bus = busmod.Bus.open(busmod.loopback_config(hub), "twin", "feeder", SITE.name,
+        # The hub routes (router mode): delivery between the services does not depend on their
+        # gossip mesh forming, which under heavy load can take longer than a test waits.
+        self.bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "twin", "feeder",
+                                   SITE.name,
                                    heartbeat_period_s=None)
         self.seen: dict[int, list[tuple[str, float]]] = {}
         self.lock = threading.Lock()
