@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -26,11 +27,25 @@ def free_port() -> int:
 
 
 def service(module: str, hub: int, *args: str) -> subprocess.Popen:
+    """Start `python -m module` on loopback, connected to the hub. Its output goes to a
+    temporary file, never a pipe: nobody drains a pipe while the test runs, and a process whose
+    pipe is full blocks on its next log line (output(p) reads the file)."""
     port = free_port()
     cmd = [sys.executable, "-m", module, "--listen", f"tcp/127.0.0.1:{port}",
            "--connect", f"tcp/127.0.0.1:{hub}", *args]
-    return subprocess.Popen(cmd, cwd=config.ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    log = tempfile.TemporaryFile(mode="w+")
+    proc = subprocess.Popen(cmd, cwd=config.ROOT, stdout=log, stderr=subprocess.STDOUT,
+                            text=True)
+    proc.log_file = log  # type: ignore[attr-defined]
+    return proc
+
+
+def output(proc: subprocess.Popen) -> str:
+    """What a process started by service() has written so far."""
+    log = proc.log_file  # type: ignore[attr-defined]
+    log.flush()
+    log.seek(0)
+    return log.read()
 
 
 @contextmanager

@@ -18,7 +18,7 @@ from schemas.messages import CameraTracks, Track, Trajectories, encode
 from services.denoise.fusion import Fusion
 from services.guidance.core import Geometry, Part, VehicleState
 from sim.cameras import CameraSource, CameraView, default_views
-from tests.procs import free_port, processes, service
+from tests.procs import free_port, output, processes, service
 
 GEO = Geometry(800.0, 150.0, 100.0, 150.0, 100 / 3.6)
 T0 = 1_700_000_000_000_000_000
@@ -209,10 +209,10 @@ def test_three_cameras_fused_over_the_bus_match_the_ground_truth(tmp_path):
                           "0.3", "--real-time-factor", "10", "--max-steps", "110",
                           "--wait-for", "denoise", "--report", str(report), *sets)
             with processes(cams):
-                out, _ = cams.communicate(timeout=30)
-                assert cams.returncode == 0, out
+                cams.wait(timeout=30)
+                assert cams.returncode == 0, output(cams)
             time.sleep(0.3)
-        den_log = den.stdout.read()
+        den_log = output(den)
     finally:
         bus.close()
     truth = json.loads(report.read_text())

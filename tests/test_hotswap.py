@@ -13,7 +13,7 @@ import pytest
 from rampguide import bus as busmod
 from rampguide import config
 from schemas.messages import Guidance, Trajectories, Trajectory
-from tests.procs import free_port, processes, service, wait_for
+from tests.procs import free_port, output, processes, service, wait_for
 
 CYCLE_S = 0.2
 SETS = ["--set", f"guidance.cycle_s={CYCLE_S}"]
@@ -109,7 +109,7 @@ def test_kill_9_of_the_primary_is_covered_within_one_second(hub):
     a = service("services.guidance.main", port, *SETS, "--instance", "a")
     b = service("services.guidance.main", port, *SETS, "--instance", "b", "--standby")
     with processes(a, b):
-        assert wait_for(lambda: feeder.published_by("a") >= 5, 20)
+        assert wait_for(lambda: feeder.published_by("a") >= 5, 20), output(a) + output(b)
         assert feeder.published_by("b") == 0
         a.send_signal(signal.SIGKILL)
         t_kill = time.monotonic()

@@ -58,6 +58,8 @@ class GuidanceService:
         self.alive: set[str] = set()
         self.stop = threading.Event()
         self.tick_s = min(0.1, cycle_s / 4)
+        self.started_mono = time.monotonic()
+        self.startup_grace_s = max(2.0, 3 * cycle_s)
         self.last_tick = time.monotonic()
         self.subs = [
             bus.subscribe("trajectories", self.on_trajectories),
@@ -146,8 +148,11 @@ class GuidanceService:
             self.primary_last_cycle = max(self.primary_last_cycle, msg.cycle)
             if self.pending is not None and self.pending.cycle <= msg.cycle:
                 self.pending = None
-            if self.role == "primary" and msg.cycle >= self.published_cycle \
-                    and self.handover_at is None:
+            # Step down for a newer cycle, or for the same cycle from a lower instance name (two
+            # instances that both started as primary settle on one, deterministically).
+            if self.role == "primary" and self.handover_at is None and (
+                    msg.cycle > self.published_cycle
+                    or (msg.cycle == self.published_cycle and instance < self.me)):
                 log.warning("instance %s publishes cycle %d: stepping down to standby",
                             instance, msg.cycle)
                 self.role = self.bus.role = "standby"
@@ -208,7 +213,11 @@ class GuidanceService:
                     continue
                 fresh = (self.last_input_mono is not None
                          and now - self.last_input_mono < 2 * self.node.params.cycle_s)
-                if self.role == "standby" and fresh and self.takeover_at is None \
+                # With no primary seen yet, wait out a start-up grace first: the primary may
+                # simply not have been heard from yet.
+                grace_ok = (self.primary is not None
+                            or now - self.started_mono > self.startup_grace_s)
+                if self.role == "standby" and fresh and self.takeover_at is None and grace_ok \
                         and now - self.primary_last_mono > self.takeover_after_s:
                     self._maybe_promote(f"no guidance from {self.primary or 'any instance'} "
                                         f"for {now - self.primary_last_mono:.1f} s")
