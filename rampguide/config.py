@@ -35,6 +35,9 @@ class Key:
     choices: tuple[str, ...] | None = None
 
     def allowed(self) -> str:
+        if self.kind is list:
+            span = f" in [{self.lo:g}, {self.hi:g}]" if self.lo is not None else ""
+            return f"a list of [a, b] number pairs, every number{span}"
         if self.choices is not None:
             return "one of " + ", ".join(repr(c) for c in self.choices)
         if self.kind is bool:
@@ -54,6 +57,8 @@ class Key:
                                               and value not in self.choices):
                 raise bad
             return value
+        if self.kind is list:
+            return self._check_pairs(value, bad)
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise bad
         if self.kind is int and (not isinstance(value, int)):
@@ -64,8 +69,31 @@ class Key:
             raise bad
         return self.kind(value)
 
+    def _check_pairs(self, value: Any, bad: ConfigError) -> list[list[float]]:
+        """A list of point pairs (calibration points), as a list of [float, float]."""
+        if not isinstance(value, list):
+            raise bad
+        out = []
+        for pair in value:
+            if not isinstance(pair, list) or len(pair) != 2:
+                raise bad
+            for number in pair:
+                if (isinstance(number, bool) or not isinstance(number, int | float)
+                        or not math.isfinite(number)
+                        or (self.lo is not None and not self.lo <= number <= self.hi)):
+                    raise bad
+            out.append([float(pair[0]), float(pair[1])])
+        return out
+
     def parse(self, text: str, where: str) -> Any:
         """Parse a command-line override value."""
+        if self.kind is list:
+            # A TOML inline array, as in the file: [[1, 2], [3, 4]]
+            try:
+                value: Any = tomllib.loads(f"v = {text}")["v"]
+            except tomllib.TOMLDecodeError:
+                value = text
+            return self.check(value, where)
         if self.kind is bool:
             low = text.strip().lower()
             if low in ("true", "1", "yes"):
@@ -101,6 +129,28 @@ SITE_KEYS: tuple[Key, ...] = (
     Key("ramp.r3.length_m", float,
         "R3: merge lane beside the outer mainline lane, from the gore to where it ends, m",
         20, 1000),
+    # The roadside camera (services/perception/camera.py): pose in the network's x, y frame.
+    Key("camera.id", str, "camera name, unique on the site"),
+    Key("camera.x_m", float, "camera pole position x in the network frame, m", -10000, 10000),
+    Key("camera.y_m", float, "camera pole position y in the network frame, m", -10000, 10000),
+    Key("camera.mount_height_m", float, "camera height above the road, m", 1, 100),
+    Key("camera.yaw_deg", float,
+        "direction of the optical axis seen from above, counterclockwise from +x, deg",
+        -360, 360),
+    Key("camera.pitch_deg", float, "optical axis below the horizontal (down is positive), deg",
+        -30, 89),
+    Key("camera.roll_deg", float, "turn about the optical axis, clockwise seen from behind, deg",
+        -45, 45),
+    Key("camera.hfov_deg", float, "horizontal field of view, deg", 5, 150),
+    Key("camera.image_width_px", int, "image width, px", 16, 8192),
+    Key("camera.image_height_px", int, "image height, px", 16, 8192),
+    Key("camera.frame_rate_hz", float, "frames per second", 1, 240),
+    Key("camera.calibration.image_px", list,
+        "calibration points in the image, [u, v] px (pixel centres; (0, 0) is the top-left "
+        "pixel), paired in order with camera.calibration.road_m", -100000, 100000),
+    Key("camera.calibration.road_m", list,
+        "the calibration points' road positions, [x, y] m in the network frame", -100000,
+        100000),
 )
 
 GUIDANCE_MODES = ("paper", "all", "gap")
@@ -167,7 +217,26 @@ PARAM_KEYS: tuple[Key, ...] = (
         "guided arm: probability per sample of a 2-4 m position outlier", 0, 0.5),
     Key("sim.perception.denoise", str,
         "guided arm: denoising mode between the noisy camera and guidance ('none': raw "
-        "positions, speed by differencing)", choices=("none", "paper", "kalman_rts", "robust")),
+        "positions, speed by differencing; 'stream': the live denoise service's smoother)",
+        choices=("none", "paper", "kalman_rts", "robust", "stream")),
+    Key("sim.perception.q", float,
+        "guided arm, mode 'stream': white-jerk spectral density of the smoother, m^2/s^5",
+        0.001, 100),
+    Key("denoise.meas_std_m", float, "one camera's position error along the road, m", 0.01, 10),
+    Key("denoise.q", float,
+        "white-jerk spectral density of each vehicle's smoother, m^2/s^5 (how fast drivers "
+        "change acceleration)", 0.001, 100),
+    Key("denoise.lag_s", float,
+        "the smoothed trajectory lags by lag_s to 2 * lag_s; guidance gets the filter's "
+        "present estimate, s", 0.05, 5),
+    Key("denoise.gate_m", float,
+        "a new camera track this close to a known vehicle's predicted station is that "
+        "vehicle, m", 0.1, 50),
+    Key("denoise.jump_m", float,
+        "a known camera track this far from its vehicle's prediction (and 5 sigma) is "
+        "another vehicle, m", 1, 500),
+    Key("denoise.lost_after_s", float, "a vehicle no camera has seen for this long is dropped, s",
+        0.1, 60),
 )
 
 _SITE_INDEX = {k.name: k for k in SITE_KEYS}
@@ -281,6 +350,23 @@ def _kmh(v: float) -> float:
     return v / 3.6
 
 
+def _check_camera(s: Mapping[str, Any], sources: tuple[str, ...]) -> None:
+    """The calibration pairs match up, are enough for a homography and lie in the image."""
+    where = ", ".join(sources)
+    image, road = s["camera.calibration.image_px"], s["camera.calibration.road_m"]
+    if len(image) != len(road):
+        raise ConfigError(f"{where}: key 'camera.calibration.image_px' has {len(image)} points "
+                          f"but 'camera.calibration.road_m' has {len(road)}: they are pairs")
+    if len(image) < 4:
+        raise ConfigError(f"{where}: key 'camera.calibration.image_px' has {len(image)} points; "
+                          "a homography needs at least 4 pairs")
+    w, h = s["camera.image_width_px"], s["camera.image_height_px"]
+    for i, (u, v) in enumerate(image):
+        if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
+            raise ConfigError(f"{where}: key 'camera.calibration.image_px' point {i} = "
+                              f"[{u:g}, {v:g}] is outside the {w}x{h} image")
+
+
 def _build(site_values: dict[str, Any], params: dict[str, Any],
            sources: tuple[str, ...]) -> Config:
     s = site_values
@@ -297,6 +383,7 @@ def _build(site_values: dict[str, Any], params: dict[str, Any],
         r2_speed_limit_mps=_kmh(s["ramp.r2.speed_limit_kmh"]),
         r3_length_m=s["ramp.r3.length_m"],
     )
+    _check_camera(site_values, sources)
     if params["sim.vtype.emergency_decel_mps2"] < params["sim.vtype.decel_mps2"]:
         raise ConfigError(
             f"{', '.join(sources)}: key 'sim.vtype.emergency_decel_mps2' = "

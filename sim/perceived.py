@@ -15,6 +15,9 @@ Estimate at the current time, mode ``sim.perception.denoise``:
               The Kalman modes are told the camera's noise (meas_std_m = pos_noise_m). The
               paper's wavelet needs 5 * 2**level samples; its level is lowered to what the
               history holds (at most the paper's 3).
+  stream      what the live denoise service gives guidance: one streaming robust smoother per
+              vehicle (services/denoise/streaming.py, fed every step), its filter estimate at
+              the newest sample; its process noise is sim.perception.q.
 While a track is too short for the mode (a vehicle just detected), the none estimate is used, and
 with a single sample the speed is the detector's (true) speed and acceleration 0.
 
@@ -35,13 +38,14 @@ import numpy as np
 
 from rampguide.config import Config
 from services.denoise.core import DenoiseInputError, denoise
+from services.denoise.streaming import StreamSmoother
 from services.guidance.core import Geometry, Part, VehicleState
 from sim.arm import geometry
 
 HISTORY_S = 10.0
 OUTLIER_MIN_M = 2.0
 OUTLIER_MAX_M = 4.0
-MODES = ("none", "paper", "kalman_rts", "robust")
+MODES = ("none", "paper", "kalman_rts", "robust", "stream")
 _PAPER_MAX_LEVEL = 3
 _PAPER_DEC_LEN = 6  # db3
 
@@ -70,7 +74,9 @@ class Perception:
         self.geo = geometry(cfg)
         self.active = self.pos_noise_m > 0 or self.outlier_rate > 0
         self.rng = np.random.default_rng(seed)
+        self.q = float(p["sim.perception.q"])
         self.history: dict[str, deque[tuple[float, float]]] = {}
+        self.smoothers: dict[str, StreamSmoother] = {}
 
     def _noisy(self, station: float) -> float:
         z = station
@@ -93,18 +99,31 @@ class Perception:
         for v in snapshot:
             seen.add(v.vehicle_id)
             hist = self.history.setdefault(v.vehicle_id, deque())
-            hist.append((t_s, self._noisy(self.geo.station(v))))
+            z = self._noisy(self.geo.station(v))
+            hist.append((t_s, z))
             while hist and hist[0][0] < t_s - HISTORY_S:
                 hist.popleft()
+            sm = None
+            if self.mode == "stream":
+                sm = self.smoothers.get(v.vehicle_id)
+                if sm is None:
+                    sm = self.smoothers[v.vehicle_id] = StreamSmoother(
+                        q=self.q, meas_std_m=max(self.pos_noise_m, 0.05))
+                sm.update(t_s, z)
             if not estimate:
                 continue
-            x, speed, accel = self._estimate(hist, v)
+            if sm is not None and len(hist) >= 3:
+                cur = sm.current()
+                x, speed, accel = cur.pos_m, cur.speed_mps, cur.accel_mps2
+            else:
+                x, speed, accel = self._estimate(hist, v)
             offset = _part_offset(self.geo, v.part)
             dist = max(0.0, min(x + offset, self.geo.part_length(v.part)))
             out.append(dataclasses.replace(v, distance_m=dist, speed_mps=max(speed, 0.0),
                                            accel_mps2=accel))
         for vid in [vid for vid in self.history if vid not in seen]:
             del self.history[vid]
+            self.smoothers.pop(vid, None)
         return out
 
     def _estimate(self, hist: deque[tuple[float, float]],

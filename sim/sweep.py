@@ -114,6 +114,33 @@ PRESETS: dict[str, Sweep] = {
         fixed={"sim.mainline_vph": 2000.0},
         paper={},
     ),
+    "perception": Sweep(
+        name="perception", title="What denoising is worth to guidance: guided arm fed through "
+                                 "a camera noise model (0.5 m, 2 % outliers) and each denoiser",
+        axis_key="sim.ramp_vph", axis_label="ramp demand (veh/h)",
+        values=(200, 300, 400),
+        series=(Series("ground truth", {"sim.perception.pos_noise_m": 0.0,
+                                        "sim.perception.outlier_rate": 0.0}),)
+        + tuple(Series(label, {"sim.perception.pos_noise_m": 0.5,
+                               "sim.perception.outlier_rate": 0.02,
+                               "sim.perception.denoise": mode})
+                for label, mode in (("no denoising", "none"), ("paper wavelet", "paper"),
+                                    ("kalman_rts", "kalman_rts"), ("robust", "robust"),
+                                    ("stream (live service)", "stream"))),
+        fixed={"sim.mainline_vph": 2000.0},
+        paper={},
+    ),
+    "noise": Sweep(
+        name="noise", title="Guidance through the live denoiser by camera noise level, ramp "
+                            "300 veh/h (2 % outliers of 2-4 m on top)",
+        axis_key="sim.perception.pos_noise_m", axis_label="camera position noise std (m)",
+        values=(0.0, 0.25, 0.5, 1.0, 2.0),
+        series=(Series("stream (live service)", {"sim.perception.denoise": "stream"}),
+                Series("no denoising", {"sim.perception.denoise": "none"})),
+        fixed={"sim.mainline_vph": 2000.0, "sim.ramp_vph": 300.0,
+               "sim.perception.outlier_rate": 0.02},
+        paper={},
+    ),
 }
 
 

@@ -27,9 +27,9 @@ def test_quick_run_writes_outputs(tmp_path, capsys):
     assert "| robust-streaming |" in capsys.readouterr().out
 
 
-def _metrics_25hz(seeds, shake_std_m=0.2):
-    tracks = [tr for s in seeds for tr in ev.synthetic_camera(s, 25.0, 3, 40.0, shake_std_m)]
-    return ev.evaluate_tracks(tracks, {}, modes=("paper", "robust"))
+def _metrics_25hz(seeds, shake_std_m=0.2, modes=("paper", "robust")):
+    cams = [ev.synthetic_camera(s, 25.0, 3, 40.0, shake_std_m) for s in seeds]
+    return ev.evaluate_tracks(cams, {"kalman_rts": {"q": 0.2}}, modes=modes)
 
 
 def test_robust_beats_paper_at_25hz():
@@ -107,3 +107,34 @@ def test_bad_file_clear_error(tmp_path, capsys):
     assert ev.main(["--quick", "--out", str(tmp_path), "--drone-csv", str(bad)]) == 2
     err = capsys.readouterr().err
     assert str(bad) in err and "row 2" in err
+
+
+def test_robust_camera_beats_the_tuned_kalman_anchor_at_25hz():
+    # the target, on seeds 20-24 (the evaluation table uses 0-19, tuning 10000+)
+    m = _metrics_25hz(range(20, 25), modes=("kalman_rts", "robust_camera"))
+    cam, anchor = m["robust_camera"], m["kalman_rts"]
+    assert cam["speed_rmse_mps"] < anchor["speed_rmse_mps"]
+    assert cam["accel_rmse_mps2"] < anchor["accel_rmse_mps2"]
+    assert cam["jerk_windows_pct"] < 5.0
+
+
+def test_camera_shake_is_recovered_and_harmless_when_absent():
+    from services.denoise.core import remove_camera_shake
+
+    rate, n = 25.0, int(40 * 25) + 1
+    errs, stds = [], []
+    for seed in range(3):
+        shake = ev.camera_shake(np.random.default_rng([seed, int(rate)]), n, rate)
+        cam = ev.synthetic_camera(seed, rate, 3, 40.0)  # draws the same shake first
+        corr, model = remove_camera_shake([(tr.t, tr.z) for tr in cam], q=0.5)
+        stds.append(model.std_m)
+        for tr, c in zip(cam, corr, strict=True):
+            k = np.round(tr.t * rate).astype(int)
+            errs.append((tr.z - c) - shake[k])
+    rms = float(np.sqrt(np.mean(np.concatenate(errs) ** 2)))
+    assert rms < 0.75 * 0.2  # the shake's std is 0.2 m: most of it is removed
+    assert all(0.1 < s < 0.3 for s in stds)
+    # no shake at all: almost nothing is attributed to it
+    cam = ev.synthetic_camera(0, rate, 3, 40.0, shake_std_m=0.0)
+    _, model = remove_camera_shake([(tr.t, tr.z) for tr in cam], q=0.5)
+    assert model.std_m < 0.06

@@ -158,6 +158,61 @@ def test_bad_input_is_counted_and_does_not_disturb_the_state():
     assert traj[0].speed_mps == pytest.approx(20.0, abs=0.5)
 
 
+def _trk(tid, dist, part="mainline", lane=0):
+    return Track(track_id=tid, x1_px=0.0, y1_px=0.0, x2_px=10.0, y2_px=10.0, class_name="car",
+                 score=0.9, part=part, distance_m=dist, lane=lane, x_m=dist, y_m=0.0)
+
+
+def test_a_camera_track_jumping_tens_of_metres_is_split_off_not_followed():
+    # The camera's tracker swaps its id onto a car 40 m ahead: the vehicle must not be dragged
+    # there; the jumped track becomes (or joins) another vehicle and the jump is counted.
+    fusion = Fusion(GEO)
+    for k in range(30):
+        trs = [_trk(7, 300.0 + 2.0 * k)] if k < 20 else [_trk(7, 340.0 + 2.0 * k)]
+        fusion.on_tracks(CameraTracks(t_ns=_ns(0.1 * k), camera_id="a", frame_index=k,
+                                      tracks=trs))
+    assert fusion.counters.jumps == 1
+    assert fusion.counters.new_vehicles == 2
+    traj = {t.vehicle_id: t for t in fusion.trajectories(_ns(2.9), "test").trajectories}
+    first = traj["f1"]  # coasting on its own prediction, where the car really is
+    assert first.distance_m == pytest.approx(300.0 + 2.0 * 29, abs=1.0)
+    assert traj["f2"].distance_m == pytest.approx(340.0 + 2.0 * 29, abs=0.5)
+
+
+def test_single_outlier_observations_are_gated_and_counted():
+    fusion = Fusion(GEO, meas_std_m=0.3)
+    rng = np.random.default_rng(1)
+    for k in range(60):
+        d = 300.0 + 2.0 * k + rng.normal(0.0, 0.3) + (6.0 if k in (25, 40) else 0.0)
+        fusion.on_tracks(CameraTracks(t_ns=_ns(0.1 * k), camera_id="a", frame_index=k,
+                                      tracks=[_trk(1, d)]))
+    fusion.trajectories(_ns(6.0), "test")
+    assert fusion.counters.outliers == 2 and fusion.counters.reinits == 0
+    tr = fusion.trajectories(_ns(5.9), "test").trajectories[0]
+    assert tr.speed_mps == pytest.approx(20.0, abs=1.0)
+
+
+def test_thousands_of_tracks_pass_through_in_bounded_memory():
+    # 3 000 vehicles cross one camera's view, one entering per frame, each seen for 30 frames:
+    # finished vehicles expire after lost_after_s (10 frames), and each live vehicle's smoother
+    # holds about a second of samples
+    fusion = Fusion(GEO, lost_after_s=1.0)
+    dt, longest, live = 0.1, 0, 0
+    for k in range(3030):
+        trs = [_trk(i, 20.0 * (k - i) * dt, lane=i % 2) for i in range(max(0, k - 29), k + 1)
+               if i < 3000]
+        fusion.on_tracks(CameraTracks(t_ns=_ns(k * dt), camera_id="a", frame_index=k,
+                                      tracks=trs))
+        live = max(live, len(fusion.vehicles))
+        longest = max([longest] + [len(v.sm.nodes) for v in fusion.vehicles.values()])
+    assert fusion.counters.new_vehicles == 3000
+    assert live <= 30 + 11 and len(fusion.assoc) <= 30 + 11
+    assert longest <= 12  # lag + block = 1 s at 10 Hz, plus the anchor sample
+    assert fusion.counters.jumps == 0 and fusion.counters.rejected == 0
+    fusion.trajectories(_ns(3030 * dt + 2.0), "test")
+    assert fusion.vehicles == {} and fusion.counters.expired == 3000
+
+
 def test_default_views_cover_the_site_with_overlaps():
     views = default_views(GEO, 3)
     assert views[0].station_from_m == pytest.approx(-450.0)

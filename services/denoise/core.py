@@ -14,7 +14,11 @@ Modes:
   derivatives come from the same local fit.
 * ``kalman_rts``: constant-acceleration Kalman filter plus Rauch-Tung-Striebel smoother.
 * ``robust``: ``kalman_rts`` with innovation gating against outliers and re-initialisation on
-  a real jump; the proposed default. ``FixedLagSmoother`` is its streaming form.
+  a real jump. ``FixedLagSmoother`` is its exact streaming form (the one-pass-per-block
+  ``streaming.StreamSmoother`` is the one the live service runs).
+* ``denoise_camera`` (the evaluation's ``robust_camera``): all tracks of one camera together,
+  the displacement they share (pole sway) estimated and removed, then ``robust`` per track;
+  the proposed default for whole tracks.
 
 Positions are stations along a path in metres, times in seconds.
 """
@@ -33,8 +37,11 @@ __all__ = [
     "DenoiseInputError",
     "Estimate",
     "FixedLagSmoother",
+    "ROBUST_CAMERA_Q",
     "SampleEstimate",
+    "ShakeModel",
     "denoise",
+    "denoise_camera",
     "denoise_kalman_rts",
     "denoise_paper",
     "denoise_robust",
@@ -533,6 +540,138 @@ class FixedLagSmoother:
         m, s = means[0], stds[0]
         return SampleEstimate(nodes[0].t, float(m[0]), float(m[1]), float(m[2]), float(s[0]),
                               float(s[1]), float(s[2]), nodes[0].inlier)
+
+
+# --------------------------------------------------------------------------------------------
+# camera shake: a displacement common to every track of one camera
+
+
+@dataclass(frozen=True)
+class ShakeModel:
+    """AR(1) pole sway: stationary std (m) and time constant (s) of the common displacement."""
+
+    std_m: float
+    tau_s: float
+
+
+SHAKE_TAU_BOUNDS_S = (0.05, 5.0)
+
+
+def _time_keys(t: np.ndarray) -> np.ndarray:
+    # tracks of one camera share frame times; a microsecond key joins them despite float error
+    return np.round(np.asarray(t, dtype=float) * 1e6).astype(np.int64)
+
+
+def estimate_shake(times_s: np.ndarray, resid_mean_m: np.ndarray, resid_var_m2: np.ndarray
+                   ) -> ShakeModel:
+    """Method of moments on the per-frame mean residual: variance minus the noise share it
+    carries, and the time constant from the lag-one autocorrelation (frames < 2 dt apart)."""
+    if len(times_s) < 10:
+        return ShakeModel(0.0, 1.0)
+    var = float(np.var(resid_mean_m) - np.mean(resid_var_m2))
+    if var <= 0:
+        return ShakeModel(0.0, 1.0)
+    dt = np.diff(times_s)
+    step = float(np.median(dt))
+    near = dt < 1.5 * step
+    r = resid_mean_m - np.mean(resid_mean_m)
+    cov1 = float(np.mean(r[1:][near] * r[:-1][near])) if np.any(near) else 0.0
+    rho = cov1 / var
+    lo, hi = SHAKE_TAU_BOUNDS_S
+    tau = hi if rho >= math.exp(-step / hi) else (
+        lo if rho <= math.exp(-step / lo) else -step / math.log(rho))
+    return ShakeModel(math.sqrt(var), tau)
+
+
+def _ar1_smooth(times_s, obs_m, obs_var_m2, model: ShakeModel) -> np.ndarray:
+    """RTS smoother of a scalar AR(1) state observed with known per-frame variances."""
+    n = len(times_s)
+    if model.std_m <= 0 or n == 0:
+        return np.zeros(n)
+    q0 = model.std_m ** 2
+    m_f = np.empty(n)
+    p_f = np.empty(n)
+    phis = np.empty(n)
+    m, p = 0.0, q0
+    for k in range(n):
+        if k:
+            phi = math.exp(-(times_s[k] - times_s[k - 1]) / model.tau_s)
+            m, p = phi * m, phi * phi * p + q0 * (1.0 - phi * phi)
+            phis[k] = phi
+        g = p / (p + obs_var_m2[k])
+        m, p = m + g * (obs_m[k] - m), (1.0 - g) * p
+        m_f[k], p_f[k] = m, p
+    out = np.empty(n)
+    out[-1] = m_f[-1]
+    for k in range(n - 2, -1, -1):
+        phi = phis[k + 1]
+        p_pred = phi * phi * p_f[k] + q0 * (1.0 - phi * phi)
+        out[k] = m_f[k] + p_f[k] * phi / p_pred * (out[k + 1] - phi * m_f[k])
+    return out
+
+
+def remove_camera_shake(tracks, *, iterations: int = 2, shake: ShakeModel | None = None,
+                        **robust_params) -> tuple[list[np.ndarray], ShakeModel]:
+    """Estimate and subtract the displacement shared by all tracks of one camera.
+
+    tracks: [(t_s, x_m), ...] of one camera, each in its own along-path metres (only the
+    direction of the shake matters, so the tracks must be on roughly parallel paths seen
+    along the same image axis, as lanes of one road are). Each round smooths every track
+    with ``robust``, takes the mean residual of the inlier samples at each frame time
+    (frames are joined by their timestamps), fits an AR(1) model to that mean (or uses
+    ``shake``), smooths it and subtracts it from the measurements. A frame with one track
+    alone still gets a (shrunk) estimate: the AR(1) prior decides how much of its residual is
+    shake. Returns the corrected measurements per track and the shake model used.
+    """
+    meas_var = robust_params.get("meas_std_m", 0.3) ** 2
+    data = [_validate(t, x, 3, "robust") for t, x in tracks]
+    corr = [x.copy() for _, x in data]
+    model = ShakeModel(0.0, 1.0) if shake is None else shake
+    if not data:
+        return corr, model
+    keys = [_time_keys(t) for t, _ in data]
+    uniq, inv = np.unique(np.concatenate(keys), return_inverse=True)
+    parts = np.cumsum([0] + [len(k) for k in keys])
+    times = uniq / 1e6
+    for _ in range(max(iterations, 1)):
+        resid = np.zeros(len(uniq))
+        count = np.zeros(len(uniq))
+        for i, (t, x) in enumerate(data):
+            est = denoise_robust(t, corr[i], **robust_params)
+            r = x - est.pos_m
+            j = inv[parts[i]:parts[i + 1]]
+            ok = est.inlier
+            np.add.at(resid, j[ok], r[ok])
+            np.add.at(count, j[ok], 1.0)
+        seen = count > 0
+        mean = resid[seen] / count[seen]
+        var = meas_var / count[seen]
+        if shake is None:
+            model = estimate_shake(times[seen], mean, var)
+        s_seen = _ar1_smooth(times[seen], mean, var, model)
+        s = np.interp(times, times[seen], s_seen) if np.any(seen) else np.zeros(len(times))
+        corr = [x - s[inv[parts[i]:parts[i + 1]]] for i, (_, x) in enumerate(data)]
+    return corr, model
+
+
+# robust_camera's process noise: with the shake taken out, the motion model can follow
+# manoeuvres faster than robust's 0.2, which has to ignore the shake (the value the
+# evaluation's tuning picks on its tuning seeds at 25 and 30 Hz; services/denoise/evaluate.py)
+ROBUST_CAMERA_Q = 0.5
+
+
+def denoise_camera(tracks, mode: str = "robust", *, shake: ShakeModel | None = None,
+                   iterations: int = 2, **params) -> tuple[list[Estimate], ShakeModel]:
+    """All tracks of one camera: camera shake removed (``remove_camera_shake``), then each
+    track denoised with ``mode`` (default ``robust`` with q = ROBUST_CAMERA_Q: the proposed
+    default offline estimator, which the evaluation calls ``robust_camera``)."""
+    if mode == "robust":
+        params.setdefault("q", ROBUST_CAMERA_Q)
+    robust_keys = {"meas_std_m", "q", "gate", "reinit_after"}
+    rp = {k: v for k, v in params.items() if k in robust_keys}
+    corr, model = remove_camera_shake(tracks, iterations=iterations, shake=shake, **rp)
+    ests = [denoise(t, z, mode, **params) for (t, _), z in zip(tracks, corr, strict=True)]
+    return ests, model
 
 
 # --------------------------------------------------------------------------------------------

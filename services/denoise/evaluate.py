@@ -23,15 +23,27 @@ from pathlib import Path
 
 import numpy as np
 
-from services.denoise.core import ROBUST_Q, DenoiseInputError, FixedLagSmoother, denoise
+from services.denoise.core import (
+    ROBUST_CAMERA_Q,
+    ROBUST_Q,
+    DenoiseInputError,
+    FixedLagSmoother,
+    denoise,
+    denoise_camera,
+)
+from services.denoise.streaming import StreamSmoother
 
 REPO = Path(__file__).resolve().parents[2]
 DATA = REPO.parent / "shared" / "data" / "trajectories"
 DRONE_CSV = DATA / "interaction_DR_USA_Intersection_EP0_tracks_000.csv"
 HIGHSIM_CSV = DATA / "highsim_raw_pixel_boxes.csv"
 
-MODES = ("paper", "savgol", "kalman_rts", "robust", "robust-streaming")
-STREAM_LAG_S = 0.5
+MODES = ("paper", "savgol", "kalman_rts", "robust", "robust_camera", "robust-fixedlag",
+         "robust-streaming", "robust-filter")
+CAMERA_MODES = ("robust_camera",)  # modes that take all tracks of one camera at once
+STREAM_LAG_S = 0.5  # robust-streaming and robust-fixedlag
+STREAM_BLOCK_S = 0.5  # robust-streaming: emitted lag is 0.5 to 1.0 s
+LAG_S = {"robust-fixedlag": "0.5", "robust-streaming": "0.5-1.0", "robust-filter": "0"}
 RATES_HZ = (10.0, 25.0, 30.0)
 ACC_MAX, DEC_MAX = 5.0, -6.0  # m/s^2, plausibility bounds
 JERK_DEADBAND = 1e-3  # m/s^3: smaller jerk has no sign (float noise on a constant acceleration)
@@ -40,6 +52,7 @@ CAR_LENGTH_M = 4.5  # assumed typical box length, for the pixel-to-metre scale
 TUNE_SEED0 = 10_000  # tuning seeds start here; evaluation seeds are 0..N-1
 SAVGOL_WINDOWS_S = (0.6, 1.0, 1.4, 2.0, 3.0, 4.0)
 KALMAN_QS = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
+CAMERA_QS = (0.2, 0.5, 1.0)  # robust_camera: three passes per track, so a smaller grid
 
 
 class EvalDataError(RuntimeError):
@@ -293,14 +306,24 @@ def add_camera_noise(tracks: list[Track], seed: int, rate_hz: float) -> list[Tra
 
 def run_mode(track: Track, mode: str, params: dict):
     """(index into the track's samples, pos, speed, accel, CPU µs per sample or update)."""
-    if mode == "robust-streaming":
-        sm = FixedLagSmoother(lag_s=STREAM_LAG_S)
+    if mode in LAG_S:
         outs = []
         c0 = time.process_time()
-        for ti, zi in zip(track.t, track.z, strict=True):
-            o = sm.update(float(ti), float(zi))
-            if o is not None:
-                outs.append((o.t_s, o.pos_m, o.speed_mps, o.accel_mps2))
+        if mode == "robust-fixedlag":
+            fl = FixedLagSmoother(lag_s=STREAM_LAG_S)
+            for ti, zi in zip(track.t, track.z, strict=True):
+                o = fl.update(float(ti), float(zi))
+                if o is not None:
+                    outs.append((o.t_s, o.pos_m, o.speed_mps, o.accel_mps2))
+        else:
+            sm = StreamSmoother(STREAM_LAG_S, STREAM_BLOCK_S)
+            for ti, zi in zip(track.t, track.z, strict=True):
+                emitted = sm.update(float(ti), float(zi))
+                if mode == "robust-filter":
+                    o = sm.current()
+                    outs.append((o.t_s, o.pos_m, o.speed_mps, o.accel_mps2))
+                else:
+                    outs.extend((o.t_s, o.pos_m, o.speed_mps, o.accel_mps2) for o in emitted)
         cpu = (time.process_time() - c0) / len(track.t) * 1e6
         a = np.array(outs).reshape(-1, 4)
         idx = np.searchsorted(track.t, a[:, 0])
@@ -370,23 +393,44 @@ def summarise(res: Result, mode: str) -> dict:
         "acc_below_-6_pct": share(res.acc_lo),
         "consistency_rel_median": (float(np.median(res.consistency)) if res.consistency
                                    else None),
-        "lag_s": STREAM_LAG_S if mode == "robust-streaming" else "offline",
+        "lag_s": LAG_S.get(mode, "offline"),
         "cpu_us_median": float(np.median(res.cpu_us)) if res.cpu_us else None,
         "n_tracks": len(res.max_jerk),
     }
 
 
-def evaluate_tracks(tracks: list[Track], params: dict, modes=MODES, truth_row: bool = True):
-    """Metrics per mode over the tracks; with truth, a 'truth' row shows the plausibility floor."""
+def run_camera_mode(tracks: list[Track], mode: str, params: dict):
+    """A camera mode over all tracks of one camera: [(idx, pos, speed, accel)], CPU µs/sample."""
+    c0 = time.process_time()
+    ests, _ = denoise_camera([(tr.t, tr.z) for tr in tracks], **params.get(mode, {}))
+    cpu = (time.process_time() - c0) / sum(len(tr.t) for tr in tracks) * 1e6
+    return [(np.arange(len(tr.t)), e.pos_m, e.speed_mps, e.accel_mps2)
+            for tr, e in zip(tracks, ests, strict=True)], cpu
+
+
+def evaluate_tracks(cameras: list[list[Track]], params: dict, modes=MODES,
+                    truth_row: bool = True):
+    """Metrics per mode over the tracks of each camera (camera modes see a camera's tracks
+    together); with truth, a 'truth' row shows the plausibility floor."""
     need = max(40, params.get("savgol", {}).get("window", 25))  # paper needs 40 (db3, J=3)
-    tracks = [tr for tr in tracks if len(tr.t) >= need]
     results = {m: Result() for m in modes}
     tr_res = Result()
-    for tr in tracks:
+    for cam in cameras:
+        tracks = [tr for tr in cam if len(tr.t) >= need]
+        if not tracks:
+            continue
         for m in modes:
-            score(results[m], tr, *run_mode(tr, m, params))
-        if truth_row and tr.pos is not None:
-            score(tr_res, tr, np.arange(len(tr.t)), tr.pos, tr.speed, tr.accel, float("nan"))
+            if m in CAMERA_MODES:
+                outs, cpu = run_camera_mode(tracks, m, params)
+                for tr, o in zip(tracks, outs, strict=True):
+                    score(results[m], tr, *o, cpu)
+            else:
+                for tr in tracks:
+                    score(results[m], tr, *run_mode(tr, m, params))
+        for tr in tracks:
+            if truth_row and tr.pos is not None:
+                score(tr_res, tr, np.arange(len(tr.t)), tr.pos, tr.speed, tr.accel,
+                      float("nan"))
     out = {m: summarise(r, m) for m, r in results.items()}
     if truth_row and tr_res.max_jerk:
         s = summarise(tr_res, "truth")
@@ -396,18 +440,28 @@ def evaluate_tracks(tracks: list[Track], params: dict, modes=MODES, truth_row: b
 
 
 def tune(rate_hz: float, seeds: list[int], n_tracks: int) -> dict:
-    """Anchor parameters with the best pooled speed RMSE on tuning seeds (not evaluation seeds)."""
-    tracks = [tr for s in seeds for tr in synthetic_camera(TUNE_SEED0 + s, rate_hz, n_tracks)]
+    """Anchor and robust_camera parameters with the best pooled speed RMSE on tuning seeds
+    (never the evaluation seeds)."""
+    cams = [synthetic_camera(TUNE_SEED0 + s, rate_hz, n_tracks) for s in seeds]
+    tracks = [tr for cam in cams for tr in cam]
 
     def speed_rmse(mode, p):
         sq = [(denoise(tr.t, tr.z, mode, **p).speed_mps - tr.speed) ** 2 for tr in tracks]
+        return float(np.sqrt(np.mean(np.concatenate(sq))))
+
+    def camera_speed_rmse(q):
+        sq = []
+        for cam in cams:
+            ests, _ = denoise_camera([(tr.t, tr.z) for tr in cam], q=q)
+            sq += [(e.speed_mps - tr.speed) ** 2 for tr, e in zip(cam, ests, strict=True)]
         return float(np.sqrt(np.mean(np.concatenate(sq))))
 
     sg = [dict(window=max(5, int(round(w * rate_hz)) | 1), order=o)
           for w in SAVGOL_WINDOWS_S for o in (2, 3)]
     best_sg = min(sg, key=lambda p: speed_rmse("savgol", p))
     best_q = min(KALMAN_QS, key=lambda q: speed_rmse("kalman_rts", {"q": q}))
-    return {"savgol": best_sg, "kalman_rts": {"q": best_q}}
+    best_cam_q = min(CAMERA_QS, key=camera_speed_rmse)
+    return {"savgol": best_sg, "kalman_rts": {"q": best_q}, "robust_camera": {"q": best_cam_q}}
 
 
 # --------------------------------------------------------------------------------------------
@@ -443,8 +497,13 @@ def markdown_table(metrics: dict, header: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_track(track: Track, params: dict, path: Path) -> None:
-    """Raw against each method like the paper's figures 7-8; position as residual to truth."""
+PLOT_MODES = ("paper", "savgol", "kalman_rts", "robust_camera", "robust-streaming")
+
+
+def plot_track(camera: list[Track], params: dict, path: Path) -> None:
+    """The camera's first track, raw against the anchors and the proposed offline and streaming
+    estimators, like the paper's figures 7-8; position as residual to truth."""
+    track = camera[0]
     import matplotlib
 
     matplotlib.use("Agg")
@@ -457,8 +516,11 @@ def plot_track(track: Track, params: dict, path: Path) -> None:
     ax[0].plot(t, track.z - track.pos, ".", color="0.6", ms=2, label="raw")
     ax[1].plot(t, raw_v, color="0.8", lw=0.6, label="raw (differenced)")
     ax[2].plot(t, raw_a, color="0.8", lw=0.6, label="raw (differenced)")
-    for m in MODES:
-        idx, pos, v, a, _ = run_mode(track, m, params)
+    for m in PLOT_MODES:
+        if m in CAMERA_MODES:
+            (idx, pos, v, a), _ = run_camera_mode(camera, m, params)[0][0], None
+        else:
+            idx, pos, v, a, _ = run_mode(track, m, params)
         tt = t[idx]
         ax[0].plot(tt, pos - track.pos[idx], lw=1, label=m)
         ax[1].plot(tt, v, lw=1, label=m)
@@ -499,23 +561,24 @@ def run(n_seeds: int = 20, out: Path = Path("out/eval/denoise"), quick: bool = F
     metrics: dict = {}
     for rate in RATES_HZ:
         params[rate] = tune(rate, list(range(n_tune)), n_tracks)
-        tracks = [tr for s in range(n_seeds)
-                  for tr in synthetic_camera(s, rate, n_tracks, duration)]
-        metrics[f"synthetic {rate:g} Hz"] = evaluate_tracks(tracks, params[rate])
-        log(f"synthetic {rate:g} Hz done ({len(tracks)} tracks, params {params[rate]})")
+        cams = [synthetic_camera(s, rate, n_tracks, duration) for s in range(n_seeds)]
+        metrics[f"synthetic {rate:g} Hz"] = evaluate_tracks(cams, params[rate])
+        log(f"synthetic {rate:g} Hz done ({n_seeds * n_tracks} tracks, params {params[rate]})")
     noisy = add_camera_noise(drone, 0, 10.0)
-    metrics["drone 10 Hz + noise"] = evaluate_tracks(noisy, params[10.0])
+    metrics["drone 10 Hz + noise"] = evaluate_tracks([noisy], params[10.0])
     log(f"drone done ({len(noisy)} tracks)")
-    metrics["HIGH-SIM raw boxes 30 fps"] = evaluate_tracks(highsim, params[30.0],
+    metrics["HIGH-SIM raw boxes 30 fps"] = evaluate_tracks([highsim], params[30.0],
                                                           truth_row=False)
     log(f"HIGH-SIM done ({len(highsim)} tracks, {hs_info['n_frames']} frames)")
     header = (f"Seeds 0..{n_seeds - 1} (evaluation), {n_tracks} tracks per camera. Anchors "
               f"tuned on separate synthetic seeds {TUNE_SEED0}..{TUNE_SEED0 + n_tune - 1} "
               "(best speed RMSE on a small grid, per rate): "
               + "; ".join(f"{r:g} Hz savgol window {p['savgol']['window']} order "
-                          f"{p['savgol']['order']}, kalman_rts q {p['kalman_rts']['q']}"
+                          f"{p['savgol']['order']}, kalman_rts q {p['kalman_rts']['q']}, "
+                          f"robust_camera q {p['robust_camera']['q']}"
                           for r, p in params.items())
-              + f". robust and robust-streaming use their defaults (q {ROBUST_Q:g}, gate 16). "
+              + f". robust and the streaming rows use their defaults (q {ROBUST_Q:g}, gate 16; "
+              f"robust_camera's own default is q {ROBUST_CAMERA_Q:g}). "
               "Drone runs "
               "with the 10 Hz parameters, HIGH-SIM with the 30 Hz ones (positions in m under "
               f"an assumed scale: {CAR_LENGTH_M} m per fitted box length). RMSEs pooled over "
@@ -526,9 +589,8 @@ def run(n_seeds: int = 20, out: Path = Path("out/eval/denoise"), quick: bool = F
     payload = {"metrics": metrics, "params": {f"{r:g}": p for r, p in params.items()},
                "highsim": hs_info, "seeds": n_seeds, "quick": quick}
     (out / "metrics.json").write_text(json.dumps(payload, indent=2))
-    track = synthetic_camera(0, 25.0, n_tracks, duration)[0]
     plot_path = out / "track_25hz.png"
-    plot_track(track, params[25.0], plot_path)
+    plot_track(synthetic_camera(0, 25.0, n_tracks, duration), params[25.0], plot_path)
     return {**payload, "table": table, "plot": str(plot_path)}
 
 

@@ -14,17 +14,23 @@ Why the pieces are as they are:
 * That decision gates on the vehicle's predicted station at the new track's time, on the same
   path: the same mainline lane, or the ramp, whose three parts R1, R2, R3 are treated as one path
   because stations run on across them, so a vehicle that crosses from R2 to R3 inside the
-  overlap is still found. Several new tracks of one frame are assigned by greedy nearest
-  neighbour over all pairs sorted by distance (not the optimal Hungarian assignment: inside a
-  4 m gate on one lane two candidates rarely compete, and the greedy result is then the same).
-* Each vehicle has a constant-acceleration Kalman filter on its station (state station, speed,
-  acceleration; white jerk). Observations of one vehicle by two cameras at the same time are
-  averaged: the filter is re-run from the state before that time with the mean and the smaller
-  variance of the mean, so the order the cameras' messages arrive in does not matter.
+  overlap is still found. The new tracks of one frame are assigned to vehicles by the Hungarian
+  algorithm (scipy's linear_sum_assignment) on the station distance inside the gate.
+* A camera track that jumps away from its vehicle's prediction by more than jump_m (an identity
+  switch in the camera's tracker, or a broken box) loses its association and is treated as a
+  new track, so one bad camera track cannot drag a vehicle tens of metres.
+* Each vehicle's trajectory is the streaming robust smoother of services/denoise/streaming.py
+  (constant acceleration, innovation gating against outliers, re-initialisation on a real jump;
+  the estimator the denoising evaluation scores). Observations of one vehicle by several
+  cameras at the same time are averaged (with the smaller variance of the mean) and enter the
+  smoother once a later time arrives; until then the published state applies them to the
+  filter's prediction without committing them, so the order the cameras' messages arrive in
+  does not matter. An observation older than the vehicle's newest is counted late and dropped.
 * A vehicle is published once it has been observed at two different times (one frame gives a
   position but no speed, and a guessed speed of 0 on the mainline would make guidance see a
   stopped car) and dropped lost_after_s after its last observation; camera track associations
-  expire with it, so memory is bounded by the traffic on the site.
+  expire with it, so memory is bounded by the traffic on the site (and each smoother holds at
+  most about a second of samples).
 """
 
 from __future__ import annotations
@@ -33,13 +39,19 @@ import dataclasses
 import math
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from schemas.messages import CameraTracks, Track, Trajectories, Trajectory
+from services.denoise.core import DenoiseInputError
+from services.denoise.streaming import StreamSmoother
 from services.guidance.core import Geometry, Part, VehicleState
 
 __all__ = ["Fusion", "FusionCounters"]
 
 _RAMP = "ramp"
+_SPEED0_STD_MPS = 20.0  # prior of a new vehicle: a stopped car and one at the limit alike
+_ACCEL0_STD_MPS2 = 1.5
+_JUMP_SIGMAS = 5.0  # a jump must also be this many predicted standard deviations
 
 
 @dataclasses.dataclass
@@ -51,6 +63,9 @@ class FusionCounters:
     expired: int = 0        # vehicles dropped after lost_after_s without an observation
     rejected: int = 0       # non-finite tracks, unknown parts, messages going back in time
     late: int = 0           # observations older than the vehicle's newest (reordered cameras)
+    jumps: int = 0          # camera tracks that jumped beyond jump_m from their vehicle
+    outliers: int = 0       # observations the smoother's gate rejected
+    reinits: int = 0        # smoothers restarted after a real jump
 
 
 @dataclasses.dataclass
@@ -59,12 +74,8 @@ class _Vehicle:
     path: tuple[str, int]
     part: Part
     lane: int
-    x: np.ndarray            # station, speed, acceleration at t_ns
-    p: np.ndarray
-    t_ns: int
-    prior_x: np.ndarray      # state before the observations of t_ns
-    prior_p: np.ndarray
-    prior_t_ns: int
+    sm: StreamSmoother
+    t_ns: int                # newest observation time (pending, not yet in the smoother)
     obs: list[float]         # stations observed at t_ns (several cameras)
     updates: int = 0         # distinct observation times
     camera: str = ""         # camera of the newest observation
@@ -76,24 +87,28 @@ def _path(part: Part, lane: int) -> tuple[str, int]:
 
 class Fusion:
     """gate_m: how far a new camera track may be from a known vehicle's predicted station to be
-    that vehicle. meas_std_m: one camera's position error along the road. jerk_psd: how fast
-    drivers change acceleration (white-jerk spectral density, m^2/s^5); 0.3 trades a speed
-    error of about 0.2 m/s at constant speed against a lag of about 0.4 m/s (rms) through a
-    2 m/s^2 acceleration, with 0.3 m camera noise at 10 Hz."""
+    that vehicle. jump_m: how far a known camera track may jump from its vehicle's prediction
+    before it is taken for another vehicle. meas_std_m: one camera's position error along the
+    road. jerk_psd: how fast drivers change acceleration (white-jerk spectral density,
+    m^2/s^5); 0.3 trades a speed error of about 0.2 m/s at constant speed against a lag of
+    about 0.4 m/s (rms) through a 2 m/s^2 acceleration, with 0.3 m camera noise at 10 Hz.
+    lag_s: the smoother's lag for the trajectory it emits (see streaming.StreamSmoother)."""
 
     def __init__(self, geo: Geometry, gate_m: float = 4.0, lost_after_s: float = 2.0, *,
                  meas_std_m: float = 0.5, jerk_psd: float = 0.3, length_m: float = 5.0,
-                 min_updates: int = 2) -> None:
+                 min_updates: int = 2, jump_m: float = 10.0, lag_s: float = 0.5) -> None:
         for name, value in (("gate_m", gate_m), ("lost_after_s", lost_after_s),
                             ("meas_std_m", meas_std_m), ("jerk_psd", jerk_psd),
-                            ("length_m", length_m)):
+                            ("length_m", length_m), ("jump_m", jump_m), ("lag_s", lag_s)):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, not {value!r}")
         self.geo = geo
         self.gate_m = gate_m
+        self.jump_m = jump_m
         self.lost_after_ns = int(round(lost_after_s * 1e9))
-        self.r = meas_std_m ** 2
+        self.meas_std_m = meas_std_m
         self.q = jerk_psd
+        self.lag_s = lag_s
         self.length_m = length_m
         self.min_updates = max(1, min_updates)
         self.counters = FusionCounters()
@@ -102,33 +117,42 @@ class Fusion:
         self.camera_t_ns: dict[str, int] = {}
         self._next = 1
         self._offsets = {p: geo.station(VehicleState("", p, 0.0, 0.0)) for p in Part}
+
+    # -- smoother --------------------------------------------------------------------------
+
+    def _smoother(self) -> StreamSmoother:
         # Before the first observation nothing is known; the speed prior is wide enough for a
         # stopped car and one at the speed limit alike.
-        self._p0 = np.diag([1e6, 20.0 ** 2, 1.5 ** 2])
+        return StreamSmoother(self.lag_s, self.lag_s, q=self.q, meas_std_m=self.meas_std_m,
+                              init_speed_std_mps=_SPEED0_STD_MPS,
+                              init_accel_std_mps2=_ACCEL0_STD_MPS2)
 
-    # -- filter ----------------------------------------------------------------------------
+    def _commit(self, v: _Vehicle) -> None:
+        """Feed the pending observations of v.t_ns (their mean) to the smoother."""
+        if not v.obs:
+            return
+        c = v.sm.counters
+        before = c.rejected, c.reinits
+        v.sm.update(v.t_ns / 1e9, sum(v.obs) / len(v.obs),
+                    meas_std_m=self.meas_std_m / math.sqrt(len(v.obs)))
+        self.counters.outliers += c.rejected - before[0]
+        self.counters.reinits += c.reinits - before[1]
+        v.obs = []
 
-    def _predict(self, x: np.ndarray, p: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        if dt <= 0:
-            return x, p
-        f = np.array([[1.0, dt, dt * dt / 2], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
-        d2, d3 = dt * dt, dt * dt * dt
-        q = self.q * np.array([[d3 * d2 / 20, d2 * d2 / 8, d3 / 6],
-                               [d2 * d2 / 8, d3 / 3, d2 / 2],
-                               [d3 / 6, d2 / 2, dt]])
-        return f @ x, f @ p @ f.T + q
-
-    def _state_at(self, v: _Vehicle, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
-        return self._predict(v.x, v.p, (t_ns - v.t_ns) / 1e9)
-
-    def _refit(self, v: _Vehicle) -> None:
-        x, p = self._predict(v.prior_x, v.prior_p, (v.t_ns - v.prior_t_ns) / 1e9)
-        z = sum(v.obs) / len(v.obs)
-        r = self.r / len(v.obs)
-        s = p[0, 0] + r
-        k = p[:, 0] / s
-        v.x = x + k * (z - x[0])
-        v.p = p - np.outer(k, p[0, :])
+    def _state_at(self, v: _Vehicle, t_ns: int) -> tuple[tuple, tuple]:
+        """(mean, std) of (station, speed, acceleration) at t_ns >= v.t_ns, pending included."""
+        if not v.obs:
+            est = v.sm.peek(t_ns / 1e9)
+        else:
+            z = sum(v.obs) / len(v.obs)
+            std = self.meas_std_m / math.sqrt(len(v.obs))
+            if not v.sm.nodes:  # first observation: a position, no speed yet
+                dt = (t_ns - v.t_ns) / 1e9
+                return (z, 0.0, 0.0), (math.hypot(std, _SPEED0_STD_MPS * dt),
+                                       _SPEED0_STD_MPS, _ACCEL0_STD_MPS2)
+            est = v.sm.peek(t_ns / 1e9, (v.t_ns / 1e9, z, std))
+        assert est is not None  # a vehicle is created with an observation
+        return est
 
     def _observe(self, v: _Vehicle, station: float, part: Part, lane: int, t_ns: int,
                  camera: str) -> None:
@@ -136,25 +160,24 @@ class Fusion:
             self.counters.late += 1
             return
         if t_ns > v.t_ns:
-            v.prior_x, v.prior_p, v.prior_t_ns = v.x, v.p, v.t_ns
+            try:
+                self._commit(v)
+            except DenoiseInputError:
+                self.counters.rejected += 1
+                v.obs = []
             v.t_ns = t_ns
-            v.obs = []
             v.updates += 1
         v.obs.append(station)
         v.part, v.lane, v.path, v.camera = part, lane, _path(part, lane), camera
-        self._refit(v)
 
     def _new_vehicle(self, station: float, part: Part, lane: int, t_ns: int,
                      camera: str) -> _Vehicle:
         gid = f"f{self._next}"
         self._next += 1
-        x0 = np.array([station, 0.0, 0.0])
-        v = _Vehicle(gid, _path(part, lane), part, lane, x0, self._p0, t_ns, x0, self._p0,
-                     t_ns, [], updates=1, camera=camera)
+        v = _Vehicle(gid, _path(part, lane), part, lane, self._smoother(), t_ns, [station],
+                     updates=1, camera=camera)
         self.vehicles[gid] = v
         self.counters.new_vehicles += 1
-        v.obs.append(station)
-        self._refit(v)
         return v
 
     # -- input -----------------------------------------------------------------------------
@@ -194,6 +217,15 @@ class Fusion:
             station, part, lane = parsed
             known = self.assoc.get((cam, tr.track_id))
             if known is not None and known[0] in self.vehicles:
+                # a lane change or the merge itself keeps the vehicle: only the distance along
+                # the road can say that the camera's track now follows another car
+                v = self.vehicles[known[0]]
+                mean, sd = self._state_at(v, max(t, v.t_ns))
+                if abs(mean[0] - station) > max(self.jump_m, _JUMP_SIGMAS * sd[0]):
+                    self.counters.jumps += 1
+                    del self.assoc[(cam, tr.track_id)]
+                    known = None
+            if known is not None and known[0] in self.vehicles:
                 self.assoc[(cam, tr.track_id)] = (known[0], t)
                 self._observe(self.vehicles[known[0]], station, part, lane, t, cam)
                 updated.add(known[0])
@@ -202,39 +234,42 @@ class Fusion:
         if fresh:
             self._associate(cam, t, fresh, updated)
 
+    def _predicted_station(self, v: _Vehicle, t_ns: int) -> float:
+        return float(self._state_at(v, max(t_ns, v.t_ns))[0][0])
+
     def _associate(self, cam: str, t: int, fresh: list[tuple[int, float, Part, int]],
                    updated: set[str]) -> None:
         # Candidates: every live vehicle this camera has not just observed through another
         # track (one camera does not see one car twice in a frame).
-        pairs = []
-        predicted = {gid: self._state_at(v, t)[0][0] for gid, v in self.vehicles.items()
-                     if gid not in updated}
+        gids = [gid for gid in self.vehicles if gid not in updated]
+        predicted = [self._predicted_station(self.vehicles[g], t) for g in gids]
+        big = 1e9
+        cost = np.full((len(fresh), len(gids)), big)
         for i, (_tid, station, part, lane) in enumerate(fresh):
             path = _path(part, lane)
-            for gid, s_pred in predicted.items():
+            for j, gid in enumerate(gids):
                 if self.vehicles[gid].path != path:
                     continue
-                d = abs(s_pred - station)
+                d = abs(predicted[j] - station)
                 if d <= self.gate_m:
-                    pairs.append((d, i, gid))
-        pairs.sort()
-        taken_tracks: set[int] = set()
-        taken_vehicles: set[str] = set()
-        for _d, i, gid in pairs:
-            if i in taken_tracks or gid in taken_vehicles:
-                continue
-            taken_tracks.add(i)
-            taken_vehicles.add(gid)
-            tid, station, part, lane = fresh[i]
-            v = self.vehicles[gid]
-            if v.camera == cam:
-                self.counters.reacquired += 1
-            else:
-                self.counters.handovers += 1
-            self.assoc[(cam, tid)] = (gid, t)
-            self._observe(v, station, part, lane, t, cam)
+                    cost[i, j] = d
+        taken: set[int] = set()
+        if gids:
+            rows, cols = linear_sum_assignment(cost)
+            for i, j in zip(rows, cols, strict=True):
+                if cost[i, j] >= big:
+                    continue
+                taken.add(int(i))
+                tid, station, part, lane = fresh[i]
+                v = self.vehicles[gids[j]]
+                if v.camera == cam:
+                    self.counters.reacquired += 1
+                else:
+                    self.counters.handovers += 1
+                self.assoc[(cam, tid)] = (v.gid, t)
+                self._observe(v, station, part, lane, t, cam)
         for i, (tid, station, part, lane) in enumerate(fresh):
-            if i in taken_tracks:
+            if i in taken:
                 continue
             v = self._new_vehicle(station, part, lane, t, cam)
             self.assoc[(cam, tid)] = (v.gid, t)
@@ -271,12 +306,11 @@ class Fusion:
         for gid, v in self.vehicles.items():
             if v.updates < self.min_updates:
                 continue
-            x, p = self._state_at(v, max(t_ns, v.t_ns))
+            x, sd = self._state_at(v, max(t_ns, v.t_ns))
             part, dist = self._road(v, float(x[0]))
             out.append(Trajectory(
                 vehicle_id=gid, part=part.value, distance_m=dist, lane=v.lane,
                 speed_mps=max(float(x[1]), 0.0), accel_mps2=float(x[2]),
                 length_m=self.length_m, equipped=False,
-                pos_std_m=math.sqrt(max(float(p[0, 0]), 0.0)),
-                speed_std_mps=math.sqrt(max(float(p[1, 1]), 0.0))))
+                pos_std_m=float(sd[0]), speed_std_mps=float(sd[1])))
         return Trajectories(t_ns=t_ns, site=site, trajectories=out)

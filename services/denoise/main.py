@@ -1,6 +1,12 @@
 """Denoise service: every camera's tracks in, one fused `trajectories` stream out, on the bus.
 
-The fusion itself is services/denoise/fusion.py; this shell only feeds it and publishes.
+The fusion itself is services/denoise/fusion.py (per-vehicle streaming robust smoothers of
+services/denoise/streaming.py); this shell only feeds it and publishes. Its parameters are the
+`denoise.*` keys of the parameter file (`--set denoise.lag_s=0.8`, ...).
+
+Counters. The fusion's counters (tracks in, vehicles, handovers, outliers gated, re-initialised
+tracks, camera tracks that jumped, rejected and late inputs) are logged every 10 s when they
+changed, and at stop.
 
 Time. A published snapshot refers to the newest camera frame received (its t_ns), not to the wall
 clock: the cameras may be a simulation running at any speed, and a snapshot stamped with a time
@@ -11,6 +17,7 @@ withdraws its advice as it does for any silent input, instead of being fed repea
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -26,14 +33,17 @@ SERVICE = "denoise"
 
 
 class DenoiseService:
-    def __init__(self, cfg: config.Config, bus: busmod.Bus, *, gate_m: float = 4.0,
-                 lost_after_s: float = 2.0, meas_std_m: float = 0.5) -> None:
+    def __init__(self, cfg: config.Config, bus: busmod.Bus) -> None:
         self.bus = bus
         self.site = cfg.site.name
         s = cfg.site
+        p = cfg.params
         geo = Geometry(s.upstream_length_m, s.r1_length_m, s.r2_length_m, s.r3_length_m,
                        s.mainline_speed_limit_mps)
-        self.fusion = Fusion(geo, gate_m, lost_after_s, meas_std_m=meas_std_m)
+        self.lost_after_s = float(p["denoise.lost_after_s"])
+        self.fusion = Fusion(geo, p["denoise.gate_m"], self.lost_after_s,
+                             meas_std_m=p["denoise.meas_std_m"], jerk_psd=p["denoise.q"],
+                             jump_m=p["denoise.jump_m"], lag_s=p["denoise.lag_s"])
         self.lock = threading.Lock()
         self.newest_ns = 0
         self.published_ns = 0
@@ -61,17 +71,18 @@ class DenoiseService:
         self.sub.close()
 
 
+def _counters(svc: DenoiseService) -> str:
+    with svc.lock:
+        c = dataclasses.asdict(svc.fusion.counters)
+        live = len(svc.fusion.vehicles)
+    return f"{live} live vehicles, " + ", ".join(f"{k.replace('_', ' ')} {v}"
+                                                for k, v in c.items())
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = service.parser("rampguide denoise", __doc__.splitlines()[0])
     ap.add_argument("--rate-hz", type=float, default=10.0,
                     help="trajectories published per wall-clock second at most (default 10)")
-    ap.add_argument("--gate-m", type=float, default=4.0,
-                    help="a new camera track within this distance of a known vehicle's "
-                         "predicted station is that vehicle (m)")
-    ap.add_argument("--lost-after-s", type=float, default=2.0,
-                    help="a vehicle no camera has seen for this long is dropped (s)")
-    ap.add_argument("--meas-std-m", type=float, default=0.5,
-                    help="one camera's position error along the road (m)")
     args = service.parse(ap, argv)
     started = service.start(args, log)
     if started is None:
@@ -82,8 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     bus = service.open_bus(args, SERVICE, cfg, announce=False)
     try:
-        svc = DenoiseService(cfg, bus, gate_m=args.gate_m, lost_after_s=args.lost_after_s,
-                             meas_std_m=args.meas_std_m)
+        svc = DenoiseService(cfg, bus)
     except ValueError as err:
         bus.close()
         log.error("%s", err)
@@ -92,18 +102,22 @@ def main(argv: list[str] | None = None) -> int:
     log.info("denoise %s started: fusing cam.tracks of every camera at %.1f Hz", args.instance,
              args.rate_hz)
     period = 1.0 / args.rate_hz
+    logged, next_log = None, time.monotonic() + 10.0
     try:
         while not stop.wait(period):
             svc.tick()
             last = svc.last_input_mono
-            bus.healthy = last is None or time.monotonic() - last < args.lost_after_s
+            bus.healthy = last is None or time.monotonic() - last < svc.lost_after_s
+            if time.monotonic() >= next_log:
+                next_log += 10.0
+                now = _counters(svc)
+                if now != logged:
+                    log.info("denoise %s: %s", args.instance, now)
+                    logged = now
     finally:
         svc.close()
         bus.close()
-        c = svc.fusion.counters
-        log.info("denoise %s stopped: %d tracks in, %d vehicles, %d handovers, %d reacquired, "
-                 "%d expired, %d rejected, %d late", args.instance, c.tracks_in, c.new_vehicles,
-                 c.handovers, c.reacquired, c.expired, c.rejected, c.late)
+        log.info("denoise %s stopped: %s", args.instance, _counters(svc))
     return 0
 
 
