@@ -1,0 +1,359 @@
+"""Multi-object tracker over one camera's detections, pure (numpy + scipy; no clock, no I/O).
+
+Input per frame: boxes (x1, y1, x2, y2 px), scores, classes and an L2-normalised identity
+embedding per box (DNN1 + DNN2, services/perception/model.py, or any detector). Output: the
+tracks of that frame with stable ids. Time comes only from the frame's own timestamp.
+
+Modes (``TrackerParams.mode``):
+
+* ``paper``: Ji et al. section 2.1 as written: the cosine similarity of every detection's
+  embedding with every track's last embedding, the Hungarian algorithm on it, a match only above
+  a similarity threshold, a new id for every unmatched detection, and a track that finds no
+  detection ends (the paper keeps no lost tracks).
+* ``default``: what measured better (docs/PERCEPTION.md): a constant-velocity Kalman filter per
+  track on the box (centre, width, height) predicts where it is; the cost combines appearance
+  (1 - cosine, against an exponential average of the track's embeddings) and overlap
+  (1 - IoU with the predicted box), gated by the predicted box; a second pass gives low-score
+  detections to the tracks left over by IoU alone (occluded cars score low); a lost-track buffer
+  keeps an unmatched track alive for ``max_lost_s`` so it can be re-found with its id; a new
+  track is shown once it has been matched ``min_hits`` times (one-frame false positives never
+  become tracks).
+
+Position on the road: the box's ground contact point (bottom centre: where the car touches the
+road, which the road-plane homography maps without the height error of the box centre), or the
+centre as the paper does (``position_point``); mapping to road coordinates is the camera
+model's job (services/perception/camera.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+__all__ = ["Detections", "TrackOut", "Tracker", "TrackerParams", "TRACKER_MODES"]
+
+TRACKER_MODES = ("paper", "default")
+_BIG = 1e6
+
+
+@dataclasses.dataclass(frozen=True)
+class Detections:
+    """One frame's detections: boxes (n, 4) x1, y1, x2, y2 px; scores (n,); classes (n,) int;
+    embeddings (n, d) L2-normalised."""
+
+    boxes: np.ndarray
+    scores: np.ndarray
+    classes: np.ndarray
+    embeddings: np.ndarray
+
+    @staticmethod
+    def empty(dim: int = 1) -> Detections:
+        return Detections(np.zeros((0, 4)), np.zeros(0), np.zeros(0, dtype=int),
+                          np.zeros((0, dim), dtype=np.float32))
+
+    def __len__(self) -> int:
+        return len(self.boxes)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackOut:
+    track_id: int
+    box: tuple[float, float, float, float]  # x1, y1, x2, y2 px (the matched detection's)
+    score: float
+    class_id: int
+    point_px: tuple[float, float]  # where the vehicle is in the image (see position_point)
+    hits: int
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackerParams:
+    """Similarity and cost thresholds are unitless in [0, 1]; times in seconds.
+
+    min_similarity: paper mode, the cosine below which a pair is not a match.
+    high_score / low_score: detections at or above high_score are matched first and may start
+        tracks; those between low_score and high_score only extend existing tracks.
+    appearance_weight: share of appearance in the first-pass cost (the rest is 1 - IoU).
+    max_cost: first-pass pairs costing more are not matched.
+    min_iou_second: second-pass (low-score) matches need at least this IoU.
+    max_lost_s: a track unmatched for longer ends.
+    min_hits: matches before a track is reported.
+    embedding_momentum: weight of the track's old embedding in its running average.
+    position_point: "contact" (bottom centre) or "centre".
+    """
+
+    mode: str = "default"
+    min_similarity: float = 0.5
+    high_score: float = 0.5
+    low_score: float = 0.2
+    appearance_weight: float = 0.5
+    max_cost: float = 0.7
+    min_iou_second: float = 0.3
+    max_lost_s: float = 1.0
+    min_hits: int = 2
+    embedding_momentum: float = 0.8
+    position_point: str = "contact"
+
+    def __post_init__(self) -> None:
+        if self.mode not in TRACKER_MODES:
+            raise ValueError(f"tracker mode {self.mode!r}: choose one of {TRACKER_MODES}")
+        if self.position_point not in ("contact", "centre"):
+            raise ValueError(f"position_point {self.position_point!r}: 'contact' or 'centre'")
+        for name in ("min_similarity", "high_score", "low_score", "appearance_weight",
+                     "max_cost", "min_iou_second", "embedding_momentum"):
+            v = getattr(self, name)
+            if not (0.0 <= v <= 1.0):
+                raise ValueError(f"{name} must be in [0, 1], not {v}")
+        if self.low_score > self.high_score:
+            raise ValueError("low_score must not exceed high_score")
+        if not (self.max_lost_s >= 0 and math.isfinite(self.max_lost_s)):
+            raise ValueError(f"max_lost_s must be finite and >= 0, not {self.max_lost_s}")
+        if self.min_hits < 1:
+            raise ValueError(f"min_hits must be >= 1, not {self.min_hits}")
+
+
+def point_of(box, which: str) -> tuple[float, float]:
+    x1, y1, x2, y2 = box
+    if which == "centre":
+        return (0.5 * (x1 + x2), 0.5 * (y1 + y2))
+    return (0.5 * (x1 + x2), float(y2))
+
+
+def iou_xyxy(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of every box of a (n, 4) with every box of b (m, 4), boxes as x1, y1, x2, y2."""
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)))
+    iw = np.clip(np.minimum(a[:, None, 2], b[None, :, 2])
+                 - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
+    ih = np.clip(np.minimum(a[:, None, 3], b[None, :, 3])
+                 - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
+    inter = iw * ih
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-9), 0.0)
+
+
+class _BoxKalman:
+    """Constant velocity on (cx, cy, w, h); noise scaled by the box height, because a car near
+    the camera moves and grows many pixels per frame and one far away a fraction of one."""
+
+    def __init__(self, box: np.ndarray, t_s: float) -> None:
+        cx, cy = 0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3])
+        w, h = box[2] - box[0], box[3] - box[1]
+        self.x = np.array([cx, cy, w, h, 0.0, 0.0, 0.0, 0.0])
+        s = max(h, 1.0)
+        self.p = np.diag([(0.1 * s) ** 2] * 4 + [(2.0 * s) ** 2] * 4)
+        self.t = t_s
+
+    def _f(self, dt: float) -> np.ndarray:
+        f = np.eye(8)
+        f[:4, 4:] = dt * np.eye(4)
+        return f
+
+    def predict(self, t_s: float) -> np.ndarray:
+        """Predicted box (x1, y1, x2, y2) at t_s, without changing the state."""
+        x = self._f(t_s - self.t) @ self.x
+        return _box(x)
+
+    def update(self, box: np.ndarray, t_s: float) -> None:
+        dt = max(t_s - self.t, 0.0)
+        f = self._f(dt)
+        s = max(self.x[3], 1.0)
+        q_acc = (1.0 * s) ** 2  # px/s^2 squared: a box's speed changes within a second
+        g = np.concatenate([0.5 * dt * dt * np.ones(4), dt * np.ones(4)])
+        q = q_acc * np.outer(g, g) * np.kron(np.ones((2, 2)), np.eye(4))
+        x = f @ self.x
+        p = f @ self.p @ f.T + q
+        z = np.array([0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3]), box[2] - box[0],
+                      box[3] - box[1]])
+        r = np.diag([(0.05 * s) ** 2] * 4)
+        h = np.hstack([np.eye(4), np.zeros((4, 4))])
+        sm = h @ p @ h.T + r
+        k = p @ h.T @ np.linalg.inv(sm)
+        self.x = x + k @ (z - h @ x)
+        self.p = (np.eye(8) - k @ h) @ p
+        self.t = t_s
+
+
+def _box(x: np.ndarray) -> np.ndarray:
+    cx, cy, w, h = x[:4]
+    w, h = max(w, 1.0), max(h, 1.0)
+    return np.array([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
+
+
+@dataclasses.dataclass
+class _Track:
+    track_id: int
+    embedding: np.ndarray
+    kf: _BoxKalman | None
+    box: np.ndarray
+    score: float
+    class_id: int
+    last_t: float
+    hits: int = 1
+
+
+@dataclasses.dataclass
+class TrackerCounters:
+    frames: int = 0
+    detections: int = 0
+    new_tracks: int = 0
+    ended_tracks: int = 0
+    second_pass_matches: int = 0
+    rejected_frames: int = 0  # frames going back in time or with malformed arrays
+
+
+class TrackerInputError(ValueError):
+    """A frame the tracker cannot use; the message says what is wrong."""
+
+
+class Tracker:
+    """One camera's tracker; feed frames in time order with ``update``."""
+
+    def __init__(self, params: TrackerParams | None = None) -> None:
+        self.params = params or TrackerParams()
+        self.tracks: list[_Track] = []
+        self._next_id = 1
+        self._last_t = -math.inf
+        self.counters = TrackerCounters()
+
+    def _check(self, det: Detections, t_s: float) -> None:
+        if not math.isfinite(t_s) or t_s <= self._last_t:
+            raise TrackerInputError(f"frame time {t_s} is not after the previous {self._last_t}")
+        n = len(det.boxes)
+        if det.boxes.shape != (n, 4) or det.scores.shape != (n,) or len(det.classes) != n \
+                or det.embeddings.ndim != 2 or len(det.embeddings) != n:
+            raise TrackerInputError(
+                f"detection arrays disagree: boxes {det.boxes.shape}, scores "
+                f"{det.scores.shape}, classes {np.shape(det.classes)}, embeddings "
+                f"{det.embeddings.shape}")
+        if n and not (np.all(np.isfinite(det.boxes)) and np.all(np.isfinite(det.scores))
+                      and np.all(np.isfinite(det.embeddings))):
+            raise TrackerInputError("detections contain non-finite values")
+
+    def update(self, det: Detections, t_s: float) -> list[TrackOut]:
+        """Track one frame at time t_s (s); returns the tracks matched in this frame.
+
+        A bad frame raises TrackerInputError, is counted, and leaves the tracker unchanged.
+        """
+        try:
+            self._check(det, t_s)
+        except TrackerInputError:
+            self.counters.rejected_frames += 1
+            raise
+        self._last_t = t_s
+        self.counters.frames += 1
+        self.counters.detections += len(det)
+        if self.params.mode == "paper":
+            matched = self._paper(det, t_s)
+        else:
+            matched = self._default(det, t_s)
+        out = []
+        for tr in matched:
+            if tr.hits >= (1 if self.params.mode == "paper" else self.params.min_hits):
+                b = tuple(float(v) for v in tr.box)
+                out.append(TrackOut(tr.track_id, b, tr.score, tr.class_id,
+                                    point_of(b, self.params.position_point), tr.hits))
+        return out
+
+    # ---------------------------------------------------------------- paper
+    def _paper(self, det: Detections, t_s: float) -> list[_Track]:
+        p = self.params
+        matched: list[_Track] = []
+        used = set()
+        if self.tracks and len(det):
+            emb = np.stack([tr.embedding for tr in self.tracks])
+            sim = det.embeddings @ emb.T
+            rows, cols = linear_sum_assignment(-sim)
+            for i, j in zip(rows, cols, strict=True):
+                if sim[i, j] >= p.min_similarity:
+                    tr = self.tracks[j]
+                    self._refresh(tr, det, i, t_s, momentum=0.0)
+                    matched.append(tr)
+                    used.add(int(i))
+        self.counters.ended_tracks += len(self.tracks) - len(matched)
+        self.tracks = list(matched)
+        for i in range(len(det)):
+            if i not in used:
+                tr = self._new(det, i, t_s, with_kf=False)
+                matched.append(tr)
+        return matched
+
+    # ---------------------------------------------------------------- default
+    def _default(self, det: Detections, t_s: float) -> list[_Track]:
+        p = self.params
+        alive = [tr for tr in self.tracks if t_s - tr.last_t <= p.max_lost_s]
+        self.counters.ended_tracks += len(self.tracks) - len(alive)
+        self.tracks = alive
+        high = np.flatnonzero(det.scores >= p.high_score)
+        low = np.flatnonzero((det.scores >= p.low_score) & (det.scores < p.high_score))
+        pred = np.array([tr.kf.predict(t_s) for tr in self.tracks]).reshape(-1, 4)
+        matched: list[_Track] = []
+        taken: set[int] = set()  # track indices
+        used: set[int] = set()  # detection indices
+        # first pass: confident detections, appearance + overlap
+        if len(self.tracks) and len(high):
+            iou = iou_xyxy(det.boxes[high], pred)
+            emb = np.stack([tr.embedding for tr in self.tracks])
+            app = 1.0 - det.embeddings[high] @ emb.T
+            cost = p.appearance_weight * app + (1.0 - p.appearance_weight) * (1.0 - iou)
+            # gate: the detection must overlap the predicted box; and a track not yet shown
+            # (fewer than min_hits) must also look like its first detection, so that clutter
+            # that happens to overlap an earlier false positive does not confirm it
+            tentative = np.array([tr.hits < p.min_hits for tr in self.tracks])
+            looks_alike = (1.0 - app) >= p.min_similarity
+            cost = np.where((iou > 0.0) & (looks_alike | ~tentative[None, :]), cost, _BIG)
+            rows, cols = linear_sum_assignment(cost)
+            for r, c in zip(rows, cols, strict=True):
+                if cost[r, c] <= p.max_cost:
+                    tr = self.tracks[c]
+                    self._refresh(tr, det, int(high[r]), t_s)
+                    matched.append(tr)
+                    taken.add(int(c))
+                    used.add(int(high[r]))
+        # second pass: low-score detections to the tracks left, by overlap alone
+        rest = [k for k in range(len(self.tracks)) if k not in taken]
+        if rest and len(low):
+            iou = iou_xyxy(det.boxes[low], pred[rest])
+            rows, cols = linear_sum_assignment(-iou)
+            for r, c in zip(rows, cols, strict=True):
+                if iou[r, c] >= p.min_iou_second:
+                    tr = self.tracks[rest[c]]
+                    self._refresh(tr, det, int(low[r]), t_s)
+                    matched.append(tr)
+                    taken.add(rest[c])
+                    self.counters.second_pass_matches += 1
+        # a confident detection no track took starts a (tentative) track
+        for i in high.tolist():
+            if i not in used:
+                matched.append(self._new(det, i, t_s, with_kf=True))
+        return matched
+
+    # ---------------------------------------------------------------- helpers
+
+    def _refresh(self, tr: _Track, det: Detections, i: int, t_s: float,
+                 momentum: float | None = None) -> None:
+        m = self.params.embedding_momentum if momentum is None else momentum
+        e = m * tr.embedding + (1.0 - m) * det.embeddings[i]
+        tr.embedding = e / max(float(np.linalg.norm(e)), 1e-12)
+        tr.box = det.boxes[i].astype(float)
+        tr.score = float(det.scores[i])
+        tr.class_id = int(det.classes[i])
+        if tr.kf is not None:
+            tr.kf.update(tr.box, t_s)
+        tr.last_t = t_s
+        tr.hits += 1
+
+    def _new(self, det: Detections, i: int, t_s: float, *, with_kf: bool) -> _Track:
+        box = det.boxes[i].astype(float)
+        e = det.embeddings[i].astype(float)
+        tr = _Track(self._next_id, e / max(float(np.linalg.norm(e)), 1e-12),
+                    _BoxKalman(box, t_s) if with_kf else None, box, float(det.scores[i]),
+                    int(det.classes[i]), t_s)
+        self._next_id += 1
+        self.tracks.append(tr)
+        self.counters.new_tracks += 1
+        return tr
