@@ -282,6 +282,7 @@ class Bus:
         self._lock = threading.Lock()          # counters, log throttling, subscriptions
         self._publish_lock = threading.Lock()  # seq numbers leave in the order they are given
         self._counters: dict[str, int] = {}
+        self._counter_sources: list[Callable[[], Mapping[str, int]]] = []
         self._seq: dict[str, int] = {}
         self._reported: dict[tuple[str, str], tuple[float, int]] = {}
         self._subscriptions: list[Subscription] = []
@@ -330,6 +331,29 @@ class Bus:
         heartbeat_errors) and the same per topic as '<counter>.<topic>'."""
         with self._lock:
             return dict(self._counters)
+
+    def add_counters(self, source: Callable[[], Mapping[str, int]]) -> None:
+        """Have every heartbeat also carry the service's own counters: source() is called
+        from the heartbeat thread once a period and returns name -> count (it must be
+        thread-safe; names should be prefixed, e.g. 'radio.sent', so they cannot shadow the
+        bus's own). A source that fails is counted as a heartbeat error and skipped."""
+        with self._lock:
+            self._counter_sources.append(source)
+
+    def heartbeat_counters(self) -> dict[str, int]:
+        """What the next heartbeat carries: the bus counters and those of every source."""
+        out = self.counters
+        with self._lock:
+            sources = list(self._counter_sources)
+        for source in sources:
+            try:
+                extra = {str(k): int(v) for k, v in source().items()}
+            except Exception as e:
+                self._drop("heartbeat_errors", None, "heartbeat", "counter source failed", e)
+                continue
+            for k, v in extra.items():
+                out.setdefault(k, v)
+        return out
 
     def _count(self, counter: str, topic_name: str | None) -> None:
         with self._lock:
@@ -474,7 +498,8 @@ class Bus:
             try:
                 self.publish("health", Heartbeat(
                     service=self.service, instance=self.instance, pid=os.getpid(),
-                    role=self.role, healthy=bool(self.healthy), counters=self.counters),
+                    role=self.role, healthy=bool(self.healthy),
+                    counters=self.heartbeat_counters()),
                     service=self.service, instance=self.instance)
             except Exception as e:
                 if self._closed:

@@ -154,8 +154,18 @@ def cmd_site_check(args: argparse.Namespace) -> int:
 PROGRAMS: dict[str, tuple[str, str]] = {
     "twin": ("sim.twin", "the SUMO digital twin on the bus"),
     "guidance": ("services.guidance.main", "the guidance service (--standby, --take-over)"),
-    "rsu-gateway": ("services.rsu_gateway.main", "the RSU gateway service"),
+    "rsu-gateway": ("services.rsu_gateway.main", "the RSU gateway service (--radio-bind, "
+                                                 "--key-store)"),
+    "obu": ("services.rsu_gateway.operator", "an OBU client and its driver display "
+                                             "(--obu ID --key FILE --rsu HOST:PORT), or the "
+                                             "operator's bind OBU VEHICLE / unbind OBU"),
+    "keys": ("services.rsu_gateway.keys", "OBU keys: provision --obu ID --store DIR, show"),
     "cameras": ("sim.cameras", "N twin camera sources publishing per-camera tracks"),
+    "perception": ("services.perception.main", "one camera's detector and tracker (--source "
+                                               "FILE|FOLDER|rtsp://...)"),
+    "render": ("sim.render", "the synthetic roadside camera: render the twin with ground truth"),
+    "calibrate-camera": ("services.perception.calibrate", "fit the site camera's homography "
+                                                          "and report its reprojection error"),
     "denoise": ("services.denoise.main", "the fusion stage: per-camera tracks in, trajectories "
                                          "out"),
     "router": ("rampguide.router", "a Zenoh router, for deployments over several hosts"),
@@ -227,7 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Roadside speed guidance for on-ramp merging (Ji et al.) and its evaluation.",
         epilog="programs with options of their own (rampguide NAME --help): "
                + "; ".join(f"{n}: {d}" for n, (_, d) in PROGRAMS.items())
-               + "; eval denoise: the denoising modes on synthetic and real trajectories")
+               + "; eval denoise: the denoising modes on synthetic and real trajectories"
+               + "; eval tracking: the camera pipeline against rendered ground truth"
+               + "; train perception: train the detector and embedding networks")
     sub = parser.add_subparsers(dest="command", required=True)
 
     demo = sub.add_parser("demo", help="the closed loop on this machine (deploy/dataflow.toml) "
@@ -313,6 +325,14 @@ def main(argv: list[str] | None = None) -> int:
         from services.denoise import evaluate
 
         return int(evaluate.main(argv[2:]) or 0)
+    if argv[:2] == ["eval", "tracking"]:
+        from services.perception import evaluate as tracking
+
+        return int(tracking.main(argv[2:]) or 0)
+    if argv[:2] == ["train", "perception"]:
+        from services.perception import train
+
+        return int(train.main(argv[2:]) or 0)
     if argv and argv[0] in PROGRAMS:
         import importlib
 

@@ -237,6 +237,66 @@ PARAM_KEYS: tuple[Key, ...] = (
         "another vehicle, m", 1, 500),
     Key("denoise.lost_after_s", float, "a vehicle no camera has seen for this long is dropped, s",
         0.1, 60),
+    Key("perception.tracker_mode", str,
+        "camera tracker: 'paper' (cosine + Hungarian only) or 'default' (measured better)",
+        choices=("paper", "default")),
+    Key("perception.position_point", str,
+        "the image point of a box that stands for the vehicle: 'contact' (bottom centre) or "
+        "'centre' (the paper)", choices=("contact", "centre")),
+    Key("perception.point_offset_m", float,
+        "added to the distance along the road of that point to give the front bumper, m "
+        "(measured by rampguide eval tracking)", -20, 20),
+    # The RSU gateway (services/rsu_gateway, docs/LIVE.md and docs/OBU_PROTOCOL.md)
+    Key("rsu_gateway.clock", str,
+        "the gateway's clock for the radio: 'wall' on a real site; 'sim' follows the twin's "
+        "simulated time (sim.clock), which the twin's OBUs keep too",
+        choices=("wall", "sim")),
+    Key("rsu_gateway.stats_log_s", float,
+        "how often the gateway logs its delivery counters, s (wall clock)", 1, 3600),
+    Key("rsu_gateway.radio.bind", str,
+        "UDP address HOST:PORT the radio listens on for OBUs; '' for no radio (instructions "
+        "on the bus only)"),
+    Key("rsu_gateway.radio.key_store", str,
+        "directory of the RSU key store (rsu.keys, from `rampguide keys provision`); re-read "
+        "when it changes, and waited for if it does not exist yet"),
+    Key("rsu_gateway.radio.key_reload_s", float,
+        "how often the key store is checked for changes, s", 0.1, 3600),
+    Key("rsu_gateway.radio.ack_timeout_s", float,
+        "a datagram not acknowledged within this is counted lost, s", 0.01, 10),
+    Key("rsu_gateway.radio.obu_timeout_s", float,
+        "an OBU not heard for this long has left (it sends a heartbeat a second), s", 0.5, 600),
+    Key("rsu_gateway.radio.withdraw_retries", int,
+        "how often an unacknowledged withdrawal is sent again", 0, 10),
+    Key("rsu_gateway.radio.max_skew_s", float,
+        "how far a datagram's timestamp may be from the receiver's clock, s", 0.05, 60),
+    Key("rsu_gateway.radio.source_rate_per_s", float,
+        "datagrams per second one source address may send (token bucket rate)", 1, 100000),
+    Key("rsu_gateway.radio.source_burst", float,
+        "datagrams one source address may send at once (token bucket size)", 1, 100000),
+    Key("rsu_gateway.radio.obu_rate_per_s", float,
+        "authentic datagrams per second one OBU may send (it needs about 11 at 10 Hz advice)",
+        1, 10000),
+    Key("rsu_gateway.radio.obu_burst", float,
+        "authentic datagrams one OBU may send at once", 1, 10000),
+    Key("rsu_gateway.binding.mode", str,
+        "how OBUs are bound to perceived vehicles: 'track' by the positions they report, "
+        "'identity' OBU id = vehicle id (the twin)", choices=("track", "identity")),
+    Key("rsu_gateway.binding.gate_m", float,
+        "an OBU's reported position must be this close to a track's to be that vehicle, m",
+        0.5, 100),
+    Key("rsu_gateway.binding.speed_gate_mps", float,
+        "and its reported speed this close to the track's, m/s", 0.1, 50),
+    Key("rsu_gateway.binding.margin_m", float,
+        "a pair counts only if every other assignment costs this much more, m", 0, 50),
+    Key("rsu_gateway.binding.confirm_reports", int,
+        "consecutive OBU reports that must agree before a binding is made", 1, 20),
+    Key("rsu_gateway.binding.release_reports", int,
+        "consecutive OBU reports against a binding that end it", 1, 20),
+    Key("rsu_gateway.binding.max_report_age_s", float,
+        "an OBU position report older than this is not compared, s", 0.1, 60),
+    Key("rsu_gateway.binding.rebind_window_s", float,
+        "for this long after its track vanished an OBU rebinds to a new track at once, s",
+        0, 60),
 )
 
 _SITE_INDEX = {k.name: k for k in SITE_KEYS}
@@ -367,6 +427,28 @@ def _check_camera(s: Mapping[str, Any], sources: tuple[str, ...]) -> None:
                               f"[{u:g}, {v:g}] is outside the {w}x{h} image")
 
 
+def _check_rsu_gateway(p: Mapping[str, Any], sources: tuple[str, ...]) -> None:
+    """The radio address parses and a radio has keys to work with."""
+    where = ", ".join(sources)
+    bind = p["rsu_gateway.radio.bind"]
+    if bind:
+        host, sep, port = bind.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
+            raise ConfigError(f"{where}: key 'rsu_gateway.radio.bind' = {bind!r} is not "
+                              "allowed: expected HOST:PORT, e.g. 0.0.0.0:4780 or "
+                              "127.0.0.1:4780, or '' for no radio")
+        if not p["rsu_gateway.radio.key_store"]:
+            raise ConfigError(f"{where}: key 'rsu_gateway.radio.key_store' is empty but the "
+                              f"radio is on (rsu_gateway.radio.bind = {bind!r}): give the "
+                              "directory of the key store (`rampguide keys provision --store "
+                              "DIR --obu ID`)")
+    if p["rsu_gateway.radio.ack_timeout_s"] >= p["rsu_gateway.radio.obu_timeout_s"]:
+        raise ConfigError(f"{where}: key 'rsu_gateway.radio.ack_timeout_s' = "
+                          f"{p['rsu_gateway.radio.ack_timeout_s']!r} must be below "
+                          "'rsu_gateway.radio.obu_timeout_s' = "
+                          f"{p['rsu_gateway.radio.obu_timeout_s']!r}")
+
+
 def _build(site_values: dict[str, Any], params: dict[str, Any],
            sources: tuple[str, ...]) -> Config:
     s = site_values
@@ -384,6 +466,7 @@ def _build(site_values: dict[str, Any], params: dict[str, Any],
         r3_length_m=s["ramp.r3.length_m"],
     )
     _check_camera(site_values, sources)
+    _check_rsu_gateway(params, sources)
     if params["sim.vtype.emergency_decel_mps2"] < params["sim.vtype.decel_mps2"]:
         raise ConfigError(
             f"{', '.join(sources)}: key 'sim.vtype.emergency_decel_mps2' = "

@@ -247,7 +247,13 @@ class Guidance(Message, kw_only=True, frozen=True):
 
 class ObuInstruction(Message, kw_only=True, frozen=True):
     """What the RSU gateway sends one vehicle's on-board unit. withdraw cancels the previous
-    instruction (the vehicle left guidance, or the inputs went stale)."""
+    instruction (the vehicle left guidance, or the inputs went stale).
+
+    obu_id: the OBU the vehicle is bound to (its own id when it has no binding).
+    radio: what the gateway's radio did with it: '' (no radio), 'sent' (a datagram left for
+        obu_id), 'unbound' (no OBU is bound to the vehicle), 'unreachable' (the OBU is not in
+        range), 'unencodable', 'send_error', or for a withdrawal 'nothing_shown' (no OBU shows
+        that vehicle's advice, so there is nothing to withdraw)."""
 
     vehicle_id: Name
     obu_id: Name
@@ -256,6 +262,7 @@ class ObuInstruction(Message, kw_only=True, frozen=True):
     reason: str
     valid_until_ns: Count
     withdraw: bool = False
+    radio: str = ""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -277,13 +284,21 @@ class Heartbeat(Message, kw_only=True, frozen=True):
 class Control(Message, kw_only=True, frozen=True):
     """A command to the instances of one service. command 'swap': an operator asks the primary
     to hand over to a standby; 'handover': the primary announces that from cycle at_cycle on,
-    to_instance publishes and it does not (both compute the same cycles from the same inputs)."""
+    to_instance publishes and it does not (both compute the same cycles from the same inputs).
+
+    To the RSU gateway: 'bind' (obu_id rides in vehicle_id) and 'unbind' (obu_id is not in the
+    vehicle it is bound to), from an operator instance (from_instance); the gateway answers
+    each with 'binding' to that instance (to_instance), ok and detail saying what it did."""
 
     service: Name
-    command: Literal["swap", "handover"]
+    command: Literal["swap", "handover", "bind", "unbind", "binding"]
     from_instance: str = ""
     to_instance: str = ""
     at_cycle: Count = 0
+    obu_id: str = ""
+    vehicle_id: str = ""
+    ok: bool = True
+    detail: str = ""
 
 
 class SimClock(Message, kw_only=True, frozen=True):

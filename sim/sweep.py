@@ -124,9 +124,9 @@ PRESETS: dict[str, Sweep] = {
         + tuple(Series(label, {"sim.perception.pos_noise_m": 0.5,
                                "sim.perception.outlier_rate": 0.02,
                                "sim.perception.denoise": mode})
-                for label, mode in (("no denoising", "none"), ("paper wavelet", "paper"),
+                for label, mode in (("stream (live service)", "stream"),
                                     ("kalman_rts", "kalman_rts"), ("robust", "robust"),
-                                    ("stream (live service)", "stream"))),
+                                    ("no denoising", "none"), ("paper wavelet", "paper"))),
         fixed={"sim.mainline_vph": 2000.0},
         paper={},
     ),

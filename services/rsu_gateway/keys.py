@@ -238,8 +238,9 @@ def provision(store_dir: Path, obu_ids: Iterable[str], rsu_id: str = "rsu1",
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m services.rsu_gateway.keys",
-                                 description="OBU keys of the RSU radio")
+    ap = argparse.ArgumentParser(prog="rampguide keys",
+                                 description="OBU keys of the RSU radio (also: python -m "
+                                             "services.rsu_gateway.keys)")
     sub = ap.add_subparsers(dest="command", required=True)
     prov = sub.add_parser("provision", help="generate keys for OBUs")
     prov.add_argument("--obu", action="append", required=True, metavar="ID",

@@ -290,18 +290,31 @@ def action(accel_mps2: float, dead_band_mps2: float = DEAD_BAND_MPS2) -> str:
 
 
 def render(view: AdviceView, *, obu_id: str = "", link_age_s: float | None = None,
-           dead_band_mps2: float = DEAD_BAND_MPS2) -> list[str]:
+           dead_band_mps2: float = DEAD_BAND_MPS2, link_lost_s: float = 10.0) -> list[str]:
     """The OBU screen as text lines. Only fresh advice shows a speed: stale advice is shown as
-    no advice, with why, so the driver is never given a number nobody stands behind."""
-    link = "RSU not heard" if link_age_s is None else f"RSU heard {link_age_s:.1f} s ago"
-    lines = [f"OBU {obu_id}  |  {link}".strip()]
+    no advice, with why, so the driver is never given a number nobody stands behind.
+
+    The header names the vehicle the advice was computed for (the roadside's id of this car:
+    a wrong one means a wrong binding) and when the RSU was last heard; an RSU that gives no
+    advice stays silent for up to reregister_s (5 s) between registrations, so only a silence
+    beyond link_lost_s is called out as a lost link."""
+    if link_age_s is None:
+        link = "RSU not heard"
+    elif link_age_s > link_lost_s:
+        link = f"RSU not heard for {link_age_s:.0f} s: out of range?"
+    else:
+        link = f"RSU heard {link_age_s:.1f} s ago"
+    who = f"OBU {obu_id}" + (f" (vehicle {view.vehicle_id})"
+                             if view.fresh and view.vehicle_id else "")
+    lines = [f"{who}  |  {link}".strip()]
     if view.fresh:
         assert view.speed_mps is not None and view.accel_mps2 is not None
         lines.append(f"  ADVISED SPEED  {view.speed_mps * 3.6:5.0f} km/h")
         lines.append(f"  {action(view.accel_mps2, dead_band_mps2):<12}({view.accel_mps2:+.1f} "
                      "m/s2)")
         if view.distance_to_merge_m is not None:
-            lines.append(f"  merge in {view.distance_to_merge_m:.0f} m")
+            # the distance to where the merge lane ends: the merge must be done before it
+            lines.append(f"  must merge in {view.distance_to_merge_m:.0f} m (lane ends)")
         else:
             lines.append("  merge distance unknown")
         age = f"{view.age_s:.1f} s" if view.age_s is not None else "?"
@@ -327,8 +340,12 @@ def _host_port(text: str) -> tuple[str, int]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m services.rsu_gateway.obu",
-                                 description="an OBU client with a text display")
+    ap = argparse.ArgumentParser(prog="rampguide obu",
+                                 description="an OBU client with a text display (also: python -m "
+                                             "services.rsu_gateway.obu)",
+                                 epilog="operator commands to the RSU gateway: rampguide obu "
+                                        "bind OBU VEHICLE, rampguide obu unbind OBU (each "
+                                        "--help)")
     ap.add_argument("--obu", required=True, help="this OBU's id (must match the key file)")
     ap.add_argument("--key", type=Path, required=True, help="this OBU's key file")
     ap.add_argument("--rsu", type=_host_port, required=True, metavar="HOST:PORT",

@@ -269,12 +269,18 @@ def clip_utf8(text: str, limit_bytes: int) -> str:
     return raw[:limit_bytes].decode("utf-8", errors="ignore")
 
 
-def encode_body(msg_type: MsgType, body: _Body) -> bytes:
-    """The body as msgpack, after the checks the receiver applies (a bug shows at the sender)."""
+def encode_body(msg_type: MsgType, body: _Body, *, check: bool = True) -> bytes:
+    """The body as msgpack, after the checks the receiver applies (a bug shows at the sender).
+
+    check=False skips them (the decode that checks costs a third of a datagram's time): only for
+    a sender that built the body from values it has checked itself, as the RSU radio does on
+    its hot path; the receiver still checks everything."""
     want = BODY_TYPES[msg_type]
     if type(body) is not want:
         raise TypeError(f"{msg_type.name} carries {want.__name__}, not {type(body).__name__}")
     data = _ENCODER.encode(body)
+    if not check:
+        return data
     try:
         _DECODERS[want].decode(data)
     except (msgspec.DecodeError, ValueError) as e:
@@ -434,7 +440,8 @@ def pack(msg_type: MsgType, body_bytes: bytes, *, sender_id: str, recipient_id: 
 
 
 def seal(msg_type: MsgType, body: _Body, *, sender_id: str, recipient_id: str, key_id: int,
-         seq: int, t_ns: int, key: bytes) -> bytes:
-    """A complete datagram: header, the encoded body, and the tag under key."""
-    return pack(msg_type, encode_body(msg_type, body), sender_id=sender_id,
+         seq: int, t_ns: int, key: bytes, check: bool = True) -> bytes:
+    """A complete datagram: header, the encoded body, and the tag under key (check: as in
+    encode_body)."""
+    return pack(msg_type, encode_body(msg_type, body, check=check), sender_id=sender_id,
                 recipient_id=recipient_id, key_id=key_id, seq=seq, t_ns=t_ns, key=key)

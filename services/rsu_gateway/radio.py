@@ -66,13 +66,15 @@ class RadioConfig:
 @dataclasses.dataclass
 class ObuEntry:
     """One OBU in range, as it reported itself. addr is where its last authentic datagram came
-    from; status its last registration or heartbeat."""
+    from; status its last registration or heartbeat, status_ns that datagram's (authenticated)
+    send time, which is when the reported position was true."""
 
     obu_id: str
     addr: tuple[str, int]
     registered_ns: int
     last_seen_ns: int
     status: p.ObuStatus
+    status_ns: int = 0
     heartbeats: int = 0
     last_seq: int = 0  # the last downlink sequence number sent to it
     last_body: p.Instruction | p.NoAdvice | None = None
@@ -119,14 +121,16 @@ class RadioCounters:
 
 @dataclasses.dataclass
 class SendReport:
-    """What one send() did. sent_perf_ns: time.perf_counter_ns() after each datagram left, when
-    traced (for the benchmark)."""
+    """What one send() did. outcomes: per instruction, in order, "sent", "unbound",
+    "unreachable", "unencodable" or "send_error". sent_perf_ns: time.perf_counter_ns() after
+    each datagram left, when traced (for the benchmark)."""
 
     sent: int = 0
     unbound: int = 0
     unreachable: int = 0
     unencodable: int = 0
     send_errors: int = 0
+    outcomes: list[str] = dataclasses.field(default_factory=list)
     sent_perf_ns: list[int] | None = None
 
 
@@ -140,10 +144,17 @@ class _Pending:
 class RsuRadio:
     def __init__(self, store: KeyStore, bind: tuple[str, int] = ("127.0.0.1", 0),
                  config: RadioConfig | None = None,
-                 clock: Callable[[], int] = time.time_ns) -> None:
+                 clock: Callable[[], int] = time.time_ns,
+                 timer: Callable[[], int] | None = None) -> None:
+        """clock: the time datagrams are stamped and judged by (ns since the epoch, as the
+        OBUs keep it). timer: the time round trips are measured in (acknowledgement timeouts,
+        round-trip times), by default the clock; a digital twin whose OBUs live in simulated
+        time passes the wall's monotonic clock here, because the datagrams still cross a real
+        network."""
         self.config = config or RadioConfig()
         self.security = RsuSecurity(store, self.config.security)
         self.clock = clock
+        self.timer = timer or clock
         self.obus: dict[str, ObuEntry] = {}
         self.counters = RadioCounters()
         self.ack_rtt_ns: collections.deque[int] = collections.deque(maxlen=4096)
@@ -168,6 +179,19 @@ class RsuRadio:
     @property
     def address(self) -> tuple[str, int]:
         return self.sock.getsockname()
+
+    def use_store(self, store: KeyStore) -> None:
+        """Take a re-read key store (OBUs provisioned while the RSU runs). Links whose key is
+        unchanged keep their replay windows and sequence numbers; a re-keyed OBU starts a new
+        link, so its old key stops working at once. A store of another RSU id replaces the
+        security state as a whole (every OBU then has to be heard again)."""
+        if store.rsu_id != self.security.rsu_id:
+            self.security = RsuSecurity(store, self.config.security)
+            self.obus.clear()
+            return
+        self.security.use_store(store)
+        for oid in [oid for oid in self.obus if oid not in store.keys]:
+            del self.obus[oid]  # its key was revoked: nothing it sends is believed any more
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -229,6 +253,7 @@ class RsuRadio:
             c.heartbeats += 1
             if entry is not None:
                 entry.addr, entry.last_seen_ns, entry.status = addr, now_ns, status
+                entry.status_ns = rec.header.t_ns
                 entry.heartbeats += 1
                 return
             c.implicit_registrations += 1
@@ -236,10 +261,12 @@ class RsuRadio:
             c.registrations += 1
         if entry is None:
             entry = self.obus[obu_id] = ObuEntry(obu_id=obu_id, addr=addr, registered_ns=now_ns,
-                                                 last_seen_ns=now_ns, status=status)
+                                                 last_seen_ns=now_ns, status=status,
+                                                 status_ns=rec.header.t_ns)
             log.debug("OBU %s registered from %s:%d", obu_id, *addr)
         else:
             entry.addr, entry.last_seen_ns, entry.status = addr, now_ns, status
+            entry.status_ns = rec.header.t_ns
         self._reply_to_registration(entry, now_ns)
 
     def _reply_to_registration(self, entry: ObuEntry, now_ns: int) -> None:
@@ -250,7 +277,7 @@ class RsuRadio:
             if self._transmit(entry, p.MsgType.INSTRUCTION, body, now_ns, retries=0):
                 self.counters.sent_replies += 1
             return
-        reply = p.NoAdvice(obu_id=entry.obu_id, reason="registered: no advice now",
+        reply = p.NoAdvice(obu_id=entry.obu_id, reason="RSU in range, no advice for now",
                            issued_ns=now_ns)
         if self._transmit(entry, p.MsgType.NO_ADVICE, reply, now_ns, retries=0):
             self.counters.sent_replies += 1
@@ -266,11 +293,12 @@ class RsuRadio:
             c.acks_superseded += 1
         elif ack.status == "expired":
             c.acks_expired += 1
-        self.ack_rtt_ns.append(now_ns - pend.sent_ns)
+        self.ack_rtt_ns.append(self.timer() - pend.sent_ns)
 
     def _housekeep(self, now_ns: int) -> None:
         c = self.counters
-        while self._deadlines and self._deadlines[0][0] <= now_ns:
+        timer_ns = self.timer()
+        while self._deadlines and self._deadlines[0][0] <= timer_ns:
             _, key = self._deadlines.popleft()
             pend = self._pending.pop(key, None)
             if pend is None:
@@ -297,7 +325,10 @@ class RsuRadio:
 
     def _transmit(self, entry: ObuEntry, mtype: p.MsgType, body: p.Instruction | p.NoAdvice,
                   now_ns: int, retries: int) -> bool:
-        seq, data = self.security.seal(mtype, body, entry.obu_id, now_ns)
+        # Every body sent here is built by this class from checked values (_body, the replies),
+        # so the sender-side re-check of protocol.encode_body is skipped: it would cost a third
+        # of a datagram's time, and the OBU checks everything anyway.
+        seq, data = self.security.seal(mtype, body, entry.obu_id, now_ns, check=False)
         try:
             self.sock.sendto(data, entry.addr)
         except OSError:
@@ -306,13 +337,17 @@ class RsuRadio:
             return False
         entry.last_seq, entry.last_body = seq, body
         key = (entry.obu_id, seq)
-        self._pending[key] = _Pending(now_ns, body, retries)
-        self._deadlines.append((now_ns + self._ack_timeout_ns, key))
+        sent_ns = self.timer()
+        self._pending[key] = _Pending(sent_ns, body, retries)
+        self._deadlines.append((sent_ns + self._ack_timeout_ns, key))
         return True
 
     def _body(self, inst: ObuInstruction, obu_id: str, distance_m: float | None, now_ns: int
               ) -> tuple[p.MsgType, p.Instruction | p.NoAdvice]:
-        issued_ns = inst.t_ns or now_ns
+        """The datagram body of an instruction, every field within the protocol's limits (the
+        caller has checked the vehicle id's length; obu_id is an OBU of the table, whose id
+        its authenticated registration proved valid)."""
+        issued_ns = min(inst.t_ns or now_ns, p.I64_MAX)
         reason = p.clip_utf8(inst.reason, p.MAX_REASON_BYTES)
         if inst.withdraw:
             return p.MsgType.NO_ADVICE, p.NoAdvice(obu_id=obu_id, vehicle_id=inst.vehicle_id,
@@ -325,8 +360,9 @@ class RsuRadio:
             distance_m = None  # unknown rather than wrong
         return p.MsgType.INSTRUCTION, p.Instruction(
             vehicle_id=inst.vehicle_id, obu_id=obu_id, speed_mps=speed_mps,
-            accel_mps2=accel_mps2, reason=reason, valid_until_ns=inst.valid_until_ns,
-            issued_ns=issued_ns, distance_to_merge_m=distance_m)
+            accel_mps2=accel_mps2, reason=reason,
+            valid_until_ns=min(inst.valid_until_ns, p.I64_MAX), issued_ns=issued_ns,
+            distance_to_merge_m=distance_m)
 
     def send(self, instructions: Iterable[ObuInstruction], obu_of: Mapping[str, str],
              distance_to_merge_m: Mapping[str, float] | None = None, *, trace: bool = False
@@ -342,27 +378,32 @@ class RsuRadio:
             if obu_id is None:
                 report.unbound += 1
                 c.unbound += 1
+                report.outcomes.append("unbound")
                 continue
             entry = self.obus.get(obu_id)
             if entry is None:
                 report.unreachable += 1
                 c.unreachable += 1
+                report.outcomes.append("unreachable")
                 continue
             if len(inst.vehicle_id.encode("utf-8")) > p.MAX_VEHICLE_ID_BYTES:
                 report.unencodable += 1
                 c.unencodable += 1
+                report.outcomes.append("unencodable")
                 continue
             distance_m = distance_to_merge_m.get(inst.vehicle_id) if distance_to_merge_m \
                 else None
             mtype, body = self._body(inst, obu_id, distance_m, now_ns)
             if self._transmit(entry, mtype, body, now_ns, retries=0):
                 report.sent += 1
+                report.outcomes.append("sent")
                 if mtype is p.MsgType.INSTRUCTION:
                     c.sent_instructions += 1
                 else:
                     c.sent_withdrawals += 1
             else:
                 report.send_errors += 1
+                report.outcomes.append("send_error")
             if report.sent_perf_ns is not None:
                 report.sent_perf_ns.append(time.perf_counter_ns())
         return report

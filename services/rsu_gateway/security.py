@@ -178,6 +178,18 @@ class RsuSecurity:
     def knows(self, obu_id: str) -> bool:
         return obu_id in self._store.keys
 
+    def use_store(self, store: KeyStore) -> None:
+        """A re-read store of the same RSU: links of OBUs whose key id and key are unchanged
+        are kept (replay windows, sequence numbers); the others start afresh or are gone."""
+        if store.rsu_id != self.rsu_id:
+            raise ValueError(f"key store of RSU {store.rsu_id!r}, not {self.rsu_id!r}")
+        old = self._store.keys
+        self._store = store
+        for oid in list(self._links):
+            new, was = store.keys.get(oid), old.get(oid)
+            if new is None or was is None or (new.key_id, new.key) != (was.key_id, was.key):
+                del self._links[oid]
+
     def _link(self, obu_id: str) -> _Link | None:
         link = self._links.get(obu_id)
         if link is None:
@@ -205,8 +217,9 @@ class RsuSecurity:
         return Received(h, p.decode_body(h, data))
 
     def seal(self, msg_type: p.MsgType, body: p.Instruction | p.NoAdvice, obu_id: str,
-             now_ns: int) -> tuple[int, bytes]:
-        """(sequence number, datagram) of a downlink message to obu_id, sent at now_ns."""
+             now_ns: int, *, check: bool = True) -> tuple[int, bytes]:
+        """(sequence number, datagram) of a downlink message to obu_id, sent at now_ns (check:
+        as in protocol.encode_body)."""
         if msg_type.uplink:
             raise ValueError(f"the RSU does not send {msg_type.name}")
         link = self._link(obu_id)
@@ -214,7 +227,8 @@ class RsuSecurity:
             raise KeyError(f"no key for OBU {obu_id!r}")
         seq = link.take_seq(now_ns)
         return seq, p.seal(msg_type, body, sender_id=self.rsu_id, recipient_id=obu_id,
-                           key_id=link.key_id, seq=seq, t_ns=now_ns, key=link.keys.downlink)
+                           key_id=link.key_id, seq=seq, t_ns=now_ns, key=link.keys.downlink,
+                           check=check)
 
 
 class ObuSecurity:
