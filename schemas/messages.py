@@ -45,6 +45,8 @@ __all__ = [
     "Heartbeat",
     "Item",
     "Message",
+    "ObuBinding",
+    "ObuBindings",
     "ObuInstruction",
     "Part",
     "Role",
@@ -265,6 +267,22 @@ class ObuInstruction(Message, kw_only=True, frozen=True):
     radio: str = ""
 
 
+class ObuBinding(Item, kw_only=True, frozen=True):
+    """One OBU bound to one perceived vehicle. how: 'track' (its position reports matched the
+    trajectory), 'operator' (pinned by a command) or 'identity' (the twin: OBU id = vehicle id)."""
+
+    vehicle_id: Name
+    obu_id: Name
+    how: str = "track"
+
+
+class ObuBindings(Message, kw_only=True, frozen=True):
+    """Every binding the RSU gateway holds now: which perceived vehicles carry a reachable OBU,
+    i.e. which ones guidance may advise (the denoise service marks them equipped)."""
+
+    bindings: list[ObuBinding]
+
+
 # ---------------------------------------------------------------------------------------------
 # Operation
 
@@ -316,6 +334,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     Trajectories,
     Guidance,
     ObuInstruction,
+    ObuBindings,
     Heartbeat,
     SimClock,
     Control,

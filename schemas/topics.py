@@ -69,6 +69,8 @@ TOPICS: dict[str, Topic] = _topics(
           "the advice of one guidance cycle"),
     Topic("obu.instruction", PREFIX + "/{site}/obu/{vehicle}/instruction", m.ObuInstruction,
           10.0, True, "the instruction the RSU gateway sends one vehicle"),
+    Topic("obu.bindings", PREFIX + "/{site}/obu/bindings", m.ObuBindings, 1.0, True,
+          "which perceived vehicles carry which OBU (the RSU gateway's bindings)"),
     Topic("sim.clock", PREFIX + "/{site}/sim/clock", m.SimClock, 10.0, True,
           "simulation time, when the site is driven by SUMO"),
     Topic("control", PREFIX + "/{site}/control/{service}", m.Control, None, True,

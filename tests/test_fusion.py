@@ -337,3 +337,48 @@ def test_three_cameras_fused_over_the_bus_match_the_ground_truth(tmp_path):
     assert sum(switches.values()) == 0, {v: s for v, s in switches.items() if s}
     assert unmatched <= 0.01 * checked
     assert "denoise 1 stopped" in den_log
+
+
+def test_vehicles_bound_to_an_obu_are_published_equipped():
+    # the RSU gateway's bindings (obu.bindings) reach the denoise service over the bus and mark
+    # exactly the bound vehicles equipped, until they are no longer confirmed
+    from schemas.messages import ObuBinding, ObuBindings
+    from services.denoise import main as den
+
+    port = free_port()
+    cfg = config.load()
+    hub = busmod.Bus.open(busmod.loopback_config(port, mode="router"), "test", "hub",
+                          cfg.site.name, heartbeat_period_s=None)
+    got: list[Trajectories] = []
+    hub.subscribe("trajectories", lambda m, _k: got.append(m))
+    svc = den.DenoiseService(cfg, hub)  # one session: Zenoh delivers to its own subscribers
+    try:
+        for k in range(3):
+            svc.on_tracks(CameraTracks(t_ns=_ns(0.1 * k), camera_id="a", frame_index=k,
+                                       tracks=[_trk(1, 300.0 + 2.0 * k), _trk(2, 340.0 + 2.0 * k,
+                                                                             lane=1)]),
+                          "")
+        hub.publish("obu.bindings", ObuBindings(bindings=[ObuBinding(vehicle_id="f2",
+                                                                     obu_id="obu-7")]))
+        deadline = time.monotonic() + 5.0
+        while svc.equipped != frozenset({"f2"}) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert svc.tick()
+        deadline = time.monotonic() + 5.0
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.02)
+        eq = {t.vehicle_id: t.equipped for t in got[-1].trajectories}
+        assert eq == {"f1": False, "f2": True}
+        # not reconfirmed within BINDINGS_STALE_S: nobody is equipped any more
+        svc.bindings_mono -= den.BINDINGS_STALE_S + 0.1
+        svc.on_tracks(CameraTracks(t_ns=_ns(0.3), camera_id="a", frame_index=3,
+                                   tracks=[_trk(1, 306.0), _trk(2, 346.0, lane=1)]), "")
+        n = len(got)
+        assert svc.tick()
+        deadline = time.monotonic() + 5.0
+        while len(got) == n and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert not any(t.equipped for t in got[-1].trajectories)
+    finally:
+        svc.close()
+        hub.close()

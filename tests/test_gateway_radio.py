@@ -203,6 +203,8 @@ def rig(tmp_path):
 
 def test_bound_by_position_advised_withdrawn_and_survives_vanishing_obus(rig):
     road, world, obus, gw = rig["road"], rig["world"], rig["obus"], rig["gateway"]
+    bindings: list = []
+    world.bus.subscribe("obu.bindings", lambda m, _k: bindings.append(m))
     # provisioned after the gateway started: it picks the store up
     keys.provision(rig["store"], ["obu-a", "obu-b", "obu-c"])
     road.put("f1", 20.0, 8.0)
@@ -214,6 +216,9 @@ def test_bound_by_position_advised_withdrawn_and_survives_vanishing_obus(rig):
     expect(lambda: world.counters().get("binding.bound_now") == 2, 10,
            what=f"two bindings; gateway log:\n{output(gw)[-2000:]}")
     assert world.counters().get("binding.bound.confirmed") == 2
+    # the bindings are published for the denoise service (which marks these vehicles equipped)
+    expect(lambda: bindings and {(b.vehicle_id, b.obu_id) for b in bindings[-1].bindings}
+           == {("f1", "obu-a"), ("f2", "obu-b")}, 3, what="obu.bindings on the bus")
 
     world.advise = {"f1": 15.0, "f2": 12.0}
     world.guiding.set()

@@ -62,6 +62,9 @@ SAMPLES: dict[type, m.Message] = {
     m.ObuInstruction: m.ObuInstruction(**HEADER, vehicle_id="ramp.3", obu_id="obu-0042",
                                        speed_mps=17.0, accel_mps2=-1.25, reason="follow",
                                        valid_until_ns=1_700_000_000_500_000_000, withdraw=True),
+    m.ObuBindings: m.ObuBindings(**HEADER, bindings=[
+        m.ObuBinding(vehicle_id="f12", obu_id="obu-0042"),
+        m.ObuBinding(vehicle_id="ramp.3", obu_id="ramp.3", how="identity")]),
     m.Heartbeat: m.Heartbeat(**HEADER, service="guidance", instance="1", pid=4242,
                              role="primary", healthy=True,
                              counters={"published": 10, "decode_errors": 0}),
@@ -371,6 +374,7 @@ def test_required_topics_exist():
         "trajectories": "rampguide/{site}/trajectories",
         "guidance": "rampguide/{site}/guidance",
         "obu.instruction": "rampguide/{site}/obu/{vehicle}/instruction",
+        "obu.bindings": "rampguide/{site}/obu/bindings",
         "sim.clock": "rampguide/{site}/sim/clock",
         "health": "rampguide/{site}/health/{service}/{instance}",
         "control": "rampguide/{site}/control/{service}",

@@ -299,8 +299,10 @@ class Fusion:
         dist = station - self._offsets[part]
         return part, min(max(dist, 0.0), self.geo.part_length(part))
 
-    def trajectories(self, t_ns: int, site: str = "site") -> Trajectories:
-        """Every live vehicle predicted to t_ns (never back before its newest observation)."""
+    def trajectories(self, t_ns: int, site: str = "site",
+                     equipped: frozenset[str] | set[str] = frozenset()) -> Trajectories:
+        """Every live vehicle predicted to t_ns (never back before its newest observation);
+        the vehicles in `equipped` (bound to an OBU by the RSU gateway) are marked so."""
         self._expire(t_ns)
         out = []
         for gid, v in self.vehicles.items():
@@ -311,6 +313,6 @@ class Fusion:
             out.append(Trajectory(
                 vehicle_id=gid, part=part.value, distance_m=dist, lane=v.lane,
                 speed_mps=max(float(x[1]), 0.0), accel_mps2=float(x[2]),
-                length_m=self.length_m, equipped=False,
+                length_m=self.length_m, equipped=gid in equipped,
                 pos_std_m=float(sd[0]), speed_std_mps=float(sd[1])))
         return Trajectories(t_ns=t_ns, site=site, trajectories=out)

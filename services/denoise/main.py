@@ -4,6 +4,10 @@ The fusion itself is services/denoise/fusion.py (per-vehicle streaming robust sm
 services/denoise/streaming.py); this shell only feeds it and publishes. Its parameters are the
 `denoise.*` keys of the parameter file (`--set denoise.lag_s=0.8`, ...).
 
+Equipped vehicles. The RSU gateway publishes which fused vehicles carry a bound OBU
+(`obu.bindings`); those are marked `equipped` in the published trajectories, so guidance
+advises only vehicles it can reach. Bindings not republished for 3 s are dropped.
+
 Counters. The fusion's counters (tracks in, vehicles, handovers, outliers gated, re-initialised
 tracks, camera tracks that jumped, rejected and late inputs) are logged every 10 s when they
 changed, and at stop.
@@ -24,12 +28,13 @@ import time
 
 from rampguide import bus as busmod
 from rampguide import config, service
-from schemas.messages import CameraTracks
+from schemas.messages import CameraTracks, ObuBindings
 from services.denoise.fusion import Fusion
 from services.guidance.core import Geometry
 
 log = logging.getLogger("rampguide.denoise")
 SERVICE = "denoise"
+BINDINGS_STALE_S = 3.0  # the gateway republishes its bindings every second
 
 
 class DenoiseService:
@@ -48,7 +53,15 @@ class DenoiseService:
         self.newest_ns = 0
         self.published_ns = 0
         self.last_input_mono: float | None = None
-        self.sub = bus.subscribe("cam.tracks", self.on_tracks, camera=None)
+        self.equipped: frozenset[str] = frozenset()
+        self.bindings_mono: float | None = None
+        self.subs = [bus.subscribe("cam.tracks", self.on_tracks, camera=None),
+                     bus.subscribe("obu.bindings", self.on_bindings)]
+
+    def on_bindings(self, msg: ObuBindings, _key: str) -> None:
+        with self.lock:
+            self.equipped = frozenset(b.vehicle_id for b in msg.bindings)
+            self.bindings_mono = time.monotonic()
 
     def on_tracks(self, msg: CameraTracks, _key: str) -> None:
         with self.lock:
@@ -62,13 +75,19 @@ class DenoiseService:
             if self.newest_ns <= self.published_ns:
                 return False
             t_ns = self.published_ns = self.newest_ns
-            out = self.fusion.trajectories(t_ns, self.site)
+            # bindings the gateway has not confirmed for a while are not trusted: a vehicle is
+            # advised only while an OBU is known to ride in it
+            if (self.bindings_mono is not None
+                    and time.monotonic() - self.bindings_mono > BINDINGS_STALE_S):
+                self.equipped = frozenset()
+            out = self.fusion.trajectories(t_ns, self.site, self.equipped)
         # Outside the lock: a blocking publish must not hold up the camera callbacks.
         self.bus.publish("trajectories", out)
         return True
 
     def close(self) -> None:
-        self.sub.close()
+        for sub in self.subs:
+            sub.close()
 
 
 def _counters(svc: DenoiseService) -> str:

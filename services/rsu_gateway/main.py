@@ -33,7 +33,15 @@ import msgspec
 
 from rampguide import bus as busmod
 from rampguide import config, service
-from schemas.messages import Control, Guidance, ObuInstruction, SimClock, Trajectories
+from schemas.messages import (
+    Control,
+    Guidance,
+    ObuBinding,
+    ObuBindings,
+    ObuInstruction,
+    SimClock,
+    Trajectories,
+)
 from services.guidance.core import Geometry, Part, VehicleState
 from services.rsu_gateway.binding import Binder, BindingConfig, BindingEvent, ObuReport
 from services.rsu_gateway.core import Gateway
@@ -186,6 +194,8 @@ class GatewayService:
         self._unknown_senders = 0
         self._keys_forced_at = 0.0
         self._lane_map_tried = False
+        self._bindings_sent: tuple[tuple[str, str], ...] | None = None
+        self._bindings_next = time.monotonic()
         self._stats_next = time.monotonic() + p["rsu_gateway.stats_log_s"]
         self.subs = [bus.subscribe("guidance", self.on_guidance)]
         if radio is not None:
@@ -448,10 +458,33 @@ class GatewayService:
                     f"{r.unreachable}; {r.expired_obus} OBU(s) expired; datagrams refused: "
                     f"{refused}")
 
+    def publish_bindings(self, force: bool = False) -> bool:
+        """Publish the bindings (obu.bindings) when they changed, or every second (force):
+        the denoise service marks the bound vehicles equipped, so guidance advises exactly the
+        vehicles that can be reached. No radio: nothing is published (the twin's vehicles
+        carry their equipped flag themselves)."""
+        if self.binder is None:
+            return False
+        with self.lock:
+            pairs = tuple(sorted(self.binder.obu_of.items()))
+            if not force and pairs == self._bindings_sent:
+                return False
+            self._bindings_sent = pairs
+            msg = ObuBindings(t_ns=self.clock(), bindings=[
+                ObuBinding(vehicle_id=v, obu_id=o,
+                           how="operator" if self.binder.pinned(o) else "track")
+                for v, o in pairs])
+        self.bus.publish("obu.bindings", msg)
+        return True
+
     def tick(self) -> None:
         """The timed work, from the main loop."""
         self.check_keys()
         self.check_stale()
+        now_mono = time.monotonic()
+        self.publish_bindings(force=now_mono >= self._bindings_next)
+        if now_mono >= self._bindings_next:
+            self._bindings_next = now_mono + 1.0
         now = time.monotonic()
         if now >= self._stats_next:
             self._stats_next = now + self.cfg.params["rsu_gateway.stats_log_s"]
