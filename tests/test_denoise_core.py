@@ -111,6 +111,17 @@ def test_modes_on_track_with_outliers():
     assert res["paper"][2] >= 5 * res["robust"][2], res
 
 
+def test_wavelet_mode_rejects_outliers_first_and_derives_speed_by_a_local_fit():
+    t, z, x, v, a = make_track()
+    est = denoise(t, z, "wavelet")
+    ep, ev, ea = errors(est, x, v, a)
+    _, pv, pa = errors(denoise(t, z, "paper"), x, v, a)
+    big = np.abs(z - x) > 2.0
+    assert np.all(~est.inlier[big])  # every 2-4 m outlier caught by the Hampel filter
+    assert ev < 0.5 * pv and ea < 0.1 * pa  # far from the paper's differencing
+    assert np.all(np.isfinite(est.speed_std_mps)) and np.all(est.speed_std_mps > 0)
+
+
 def test_robust_is_no_worse_without_outliers():
     t, z, x, v, a = make_track(seed=11, n_outliers=0)
     er = errors(denoise(t, z, "robust"), x, v, a)

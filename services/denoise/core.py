@@ -12,6 +12,9 @@ Modes:
   the paper's threshold function). Kept to reproduce the paper, not as a default.
 * ``savgol``: Savitzky-Golay local polynomial least squares, the classical anchor whose
   derivatives come from the same local fit.
+* ``wavelet``: the wavelet route done for the frame rate: Hampel outlier rejection first, a
+  decomposition level chosen from the frame rate, sym8 with symmetric edges, soft universal
+  threshold, derivatives from a local quadratic fit.
 * ``kalman_rts``: constant-acceleration Kalman filter plus Rauch-Tung-Striebel smoother.
 * ``robust``: ``kalman_rts`` with innovation gating against outliers and re-initialisation on
   a real jump. ``FixedLagSmoother`` is its exact streaming form (the one-pass-per-block
@@ -46,6 +49,7 @@ __all__ = [
     "denoise_paper",
     "denoise_robust",
     "denoise_savgol",
+    "denoise_wavelet",
 ]
 
 
@@ -263,6 +267,77 @@ def denoise_savgol(t_s, x_m, *, window: int = 25, order: int = 3,
         noise_std_m = float(np.sqrt(np.mean(resid ** 2) * dof_scale))
     sd = noise_std_m * gain
     return _make_estimate(t, out[0], out[1], out[2], sd[0], sd[1], sd[2])
+
+
+# --------------------------------------------------------------------------------------------
+# wavelet: outliers first, a level for the frame rate, symmetric edges, derivatives by local fit
+
+WAVELET_BAND_HZ = 0.4  # vehicle speed changes live below this; the approximation keeps it
+
+
+def hampel(x: np.ndarray, half_window: int, n_sigmas: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """Outliers replaced: (cleaned, outlier mask). A moving vehicle's positions are a ramp, so
+    the test runs on the residual from a local trend (the median of the neighbours' positions
+    shifted by the median step): a sample is an outlier when that residual is more than
+    n_sigmas robust standard deviations (1.4826 MAD of the residuals around it) away."""
+    n = len(x)
+    k = 2 * half_window + 1
+    step = float(np.median(np.diff(x))) if n > 1 else 0.0
+    idx = np.arange(n)
+    trend = x - step * idx  # the ramp removed: what is left is noise, outliers and manoeuvres
+    mode = "reflect" if n > half_window else "edge"
+    win = np.lib.stride_tricks.sliding_window_view(np.pad(trend, half_window, mode=mode), k)[:n]
+    med = np.median(win, axis=1)
+    resid = trend - med
+    rwin = np.lib.stride_tricks.sliding_window_view(np.pad(resid, half_window, mode=mode), k)[:n]
+    mad = 1.4826 * np.median(np.abs(rwin), axis=1)
+    out = np.abs(resid) > n_sigmas * np.maximum(mad, 1e-9)
+    return np.where(out, med + step * idx, x), out
+
+
+def denoise_wavelet(t_s, x_m, *, wavelet: str = "sym8", band_hz: float = WAVELET_BAND_HZ,
+                    hampel_s: float = 0.5, deriv_window_s: float = 2.0) -> Estimate:
+    """The wavelet approach done for the frame rate: outliers out first, then shrinkage.
+
+    1. Hampel filter over hampel_s (s): a 2-4 m outlier is replaced by the local median before
+       any shrinkage can smear it into its neighbours (the paper's soft shrinkage keeps it).
+    2. The track is put on a uniform grid at its median dt (gaps bridged linearly, flagged).
+    3. Decomposition level J from the frame rate: the approximation keeps [0, fs / 2^(J+1)],
+       chosen as close as possible to band_hz (0.4 Hz: speed changes of normal driving), so at
+       25 Hz J = 5 (0.39 Hz), at 10 Hz J = 4 (0.31 Hz), not the paper's fixed 3 (1.6 Hz at
+       25 Hz). Wavelet sym8 (near symmetric, smooth), symmetric extension at both ends (no
+       periodic wrap-around), soft universal threshold with the noise level estimated from
+       the finest details (MAD / 0.6745).
+    4. Speed and acceleration by a local quadratic least-squares fit (deriv_window_s) to the
+       denoised positions, evaluated at each sample (one-sided at the ends), not by
+       differencing.
+    Stds: the noise level times the local fit's gains (as savgol), an honest lower bound.
+    """
+    t, x = _validate(t_s, x_m, 16, "wavelet")
+    dt = float(np.median(np.diff(t)))
+    fs = 1.0 / dt
+    x_clean, outliers = hampel(x, max(1, int(round(hampel_s * fs / 2))))
+    grid = t[0] + dt * np.arange(int(round((t[-1] - t[0]) / dt)) + 1)
+    xg = np.interp(grid, t, x_clean)
+    w = pywt.Wavelet(wavelet)
+    level = max(1, int(round(math.log2(fs / (2.0 * band_hz)))))
+    level = min(level, pywt.dwt_max_level(len(xg), w.dec_len))
+    if level < 1:
+        raise DenoiseInputError(f"track too short for wavelet {wavelet} ({len(xg)} samples)")
+    coeffs = pywt.wavedec(xg, w, mode="symmetric", level=level)
+    sigma = float(np.median(np.abs(coeffs[-1]))) / 0.6745
+    thr = sigma * math.sqrt(2.0 * math.log(len(xg)))
+    coeffs = [coeffs[0]] + [pywt.threshold(c, thr, mode="soft") for c in coeffs[1:]]
+    xs = pywt.waverec(coeffs, w, mode="symmetric")[:len(xg)]
+    win = max(5, int(round(deriv_window_s * fs)) | 1)
+    win = min(win, len(xg) - (1 - len(xg) % 2))
+    est = denoise_savgol(grid, xs, window=win, order=2, noise_std_m=max(sigma, 1e-6))
+    pos = np.interp(t, grid, xs)
+    vel = np.interp(t, grid, est.speed_mps)
+    acc = np.interp(t, grid, est.accel_mps2)
+    return _make_estimate(t, pos, vel, acc, np.interp(t, grid, est.pos_std_m),
+                          np.interp(t, grid, est.speed_std_mps),
+                          np.interp(t, grid, est.accel_std_mps2), ~outliers)
 
 
 # --------------------------------------------------------------------------------------------
@@ -679,6 +754,7 @@ def denoise_camera(tracks, mode: str = "robust", *, shake: ShakeModel | None = N
 MODES = {
     "paper": denoise_paper,
     "savgol": denoise_savgol,
+    "wavelet": denoise_wavelet,
     "kalman_rts": denoise_kalman_rts,
     "robust": denoise_robust,
 }

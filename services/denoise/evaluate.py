@@ -38,7 +38,8 @@ DATA = REPO.parent / "shared" / "data" / "trajectories"
 DRONE_CSV = DATA / "interaction_DR_USA_Intersection_EP0_tracks_000.csv"
 HIGHSIM_CSV = DATA / "highsim_raw_pixel_boxes.csv"
 
-MODES = ("paper", "savgol", "kalman_rts", "robust", "robust_camera", "robust-fixedlag",
+MODES = ("paper", "savgol", "wavelet", "kalman_rts", "robust", "robust_camera",
+         "robust-fixedlag",
          "robust-streaming", "robust-filter")
 CAMERA_MODES = ("robust_camera",)  # modes that take all tracks of one camera at once
 STREAM_LAG_S = 0.5  # robust-streaming and robust-fixedlag

@@ -95,6 +95,7 @@ class TrackerParams:
     min_hits: int = 2
     embedding_momentum: float = 0.8
     position_point: str = "contact"
+    smooth_point: bool = True
 
     def __post_init__(self) -> None:
         if self.mode not in TRACKER_MODES:
@@ -255,8 +256,12 @@ class Tracker:
         for tr in matched:
             if tr.hits >= (1 if self.params.mode == "paper" else self.params.min_hits):
                 b = tuple(float(v) for v in tr.box)
+                # the point comes from the filtered box where there is one: a detection box's
+                # bottom edge jitters by a pixel or two, which far away is metres on the road
+                pb = (tuple(float(v) for v in _box(tr.kf.x)) if tr.kf is not None
+                      and self.params.smooth_point else b)
                 out.append(TrackOut(tr.track_id, b, tr.score, tr.class_id,
-                                    point_of(b, self.params.position_point), tr.hits))
+                                    point_of(pb, self.params.position_point), tr.hits))
         return out
 
     # ---------------------------------------------------------------- paper
