@@ -239,6 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
                + "; ".join(f"{n}: {d}" for n, (_, d) in PROGRAMS.items())
                + "; eval denoise: the denoising modes on synthetic and real trajectories"
                + "; eval tracking: the camera pipeline against rendered ground truth"
+               + "; eval footage: the camera pipeline on the real highway videos"
                + "; train perception: train the detector and embedding networks")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -329,6 +330,10 @@ def main(argv: list[str] | None = None) -> int:
         from services.perception import evaluate as tracking
 
         return int(tracking.main(argv[2:]) or 0)
+    if argv[:2] == ["eval", "footage"]:
+        from services.perception import footage
+
+        return int(footage.main(argv[2:]) or 0)
     if argv[:2] == ["train", "perception"]:
         from services.perception import train
 

@@ -1,0 +1,284 @@
+"""`rampguide eval tracking`: the camera pipeline against the twin's ground truth.
+
+Held-out rendered sequences (seeds, camera poses and weather unlike training: the training
+seeds are 1-8 and 1001, its camera jitter at most 6 degrees of yaw; here seeds from 2001, a pole
+moved further and turned more, and a dull, noisier, blurrier day) are rendered by sim/render.py
+with their MOTChallenge ground truth. The trained detector runs once per frame; each tracker
+variant then runs on the same detections:
+
+* ``paper``: the paper's association (cosine + Hungarian, new ids for the unmatched), the box
+  centre as the vehicle's point;
+* ``default``: the default tracker, ground contact point;
+* ``default-centre``: the default tracker with the paper's centre point (the position-point
+  comparison the issue asks for).
+
+Scored: MOTA, IDF1, HOTA (trackeval, services/perception/mot.py, checked against the known
+answer) on the vehicles a detector can be asked to see (within ``RANGE_M`` of the camera, at
+least ``MIN_VISIBILITY`` visible, ``MIN_SIDE_PX`` on their shorter side); a tracker box on a
+vehicle outside that set (IoU >= 0.3), or whose road point is beyond the range, is neither a hit
+nor a false positive (MOTChallenge's distractor rule, and an evaluation region on the road).
+Road position: for every tracker box matched to a ground-truth box (IoU >= 0.5), the distance
+along the road of its point plus ``perception.point_offset_m`` against the vehicle's true front
+bumper (SUMO's position) on the same part; median and 90th percentile within ``RANGE_M``. The
+offset itself is measured on a separate calibration sequence and reported. Timing: CPU per
+frame of detection + embedding + association on one thread, median.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from services.perception.core import Detections, Tracker, TrackerParams, iou_xyxy
+from services.perception.mot import evaluate as mot_evaluate
+
+RANGE_M = 150.0
+RANGE_MARGIN_M = 10.0  # a tracker box is outside the evaluated range beyond RANGE_M + this
+IGNORE_IOU = 0.3  # a box this much on a vehicle not asked for is not a false positive
+MIN_VISIBILITY = 0.3
+MIN_SIDE_PX = 6.0
+HELDOUT_SEEDS = (2001, 2002, 2003)
+CALIBRATION_SEED = 2101
+VARIANTS = {
+    "paper": dict(mode="paper", position_point="centre"),
+    "default": dict(mode="default", position_point="contact"),
+    "default-centre": dict(mode="default", position_point="centre"),
+}
+
+
+def heldout_camera(base: Any, k: int) -> Any:
+    """Poses unlike training's: the k-th held-out pole."""
+    poses = [dict(dx=18.0, dy=-5.0, dh=3.0, dyaw=-9.0, dpitch=2.5),
+             dict(dx=-16.0, dy=-2.0, dh=-3.0, dyaw=8.0, dpitch=-2.0),
+             dict(dx=0.0, dy=-6.0, dh=5.0, dyaw=-4.0, dpitch=4.5)]
+    p = poses[k % len(poses)]
+    return dataclasses.replace(base, x_m=base.x_m + p["dx"], y_m=base.y_m + p["dy"],
+                               mount_height_m=base.mount_height_m + p["dh"],
+                               yaw_deg=base.yaw_deg + p["dyaw"],
+                               pitch_deg=base.pitch_deg + p["dpitch"])
+
+
+def heldout_effects() -> Any:
+    """A dull, windy day with a noisier sensor than training's range."""
+    from sim.render import Effects
+
+    return Effects(shake_std_deg=0.07, shake_roll_std_deg=0.02, gain_std=0.12,
+                   offset_std_dn=7.0, shadows=False, sun_azimuth_deg=200.0,
+                   sun_elevation_deg=25.0, exposure_s=0.014, lens_blur_px=1.1,
+                   noise_std_dn=5.0)
+
+
+def render_sequence(cfg: Any, seed: int, camera: Any, effects: Any, frames: int,
+                    start_s: float = 110.0, frame_rate_hz: float = 25.0) -> list[Any]:
+    """sim.render.Frame objects of one sequence (ground truth included)."""
+    from sim.render import Renderer, RoadScene, TwinFeed
+    from sim.runner import open_arm
+
+    renderer = Renderer(camera, RoadScene.from_site(cfg.site), effects=effects, seed=seed,
+                        frame_rate_hz=frame_rate_hz)
+    out = []
+    with open_arm(cfg, seed) as sim:
+        feed = TwinFeed(sim)
+        for i in range(frames):
+            t = start_s + i / frame_rate_hz
+            if not feed.advance_to(t):
+                break
+            out.append(renderer.render(feed.states_at(t), t))
+    return out
+
+
+def _required(t: Any) -> bool:
+    x1, y1, x2, y2 = t.box_px
+    return (t.range_m <= RANGE_M and t.visibility >= MIN_VISIBILITY
+            and min(x2 - x1, y2 - y1) >= MIN_SIDE_PX)
+
+
+def _match(a: np.ndarray, b: np.ndarray, thr: float = 0.5) -> list[tuple[int, int]]:
+    if len(a) == 0 or len(b) == 0:
+        return []
+    iou = iou_xyxy(a, b)
+    rows, cols = linear_sum_assignment(-iou)
+    return [(int(r), int(c)) for r, c in zip(rows, cols, strict=True) if iou[r, c] >= thr]
+
+
+def score_sequence(frames: list[Any], dets: list[Detections], variant: dict, pipeline_bits,
+                   point_offset_m: float) -> dict[str, Any]:
+    """MOT metrics and road-position errors of one tracker variant on one sequence."""
+    from services.perception.camera import apply_homography
+
+    road_from_image, roadmap, camera_xy = pipeline_bits
+    tracker = Tracker(TrackerParams(**variant))
+    gt_rows: dict[int, list] = {}
+    tr_rows: dict[int, list] = {}
+    pos_err: list[float] = []
+    cpu = []
+    mot_ids: dict[str, int] = {}
+    for k, (fr, det) in enumerate(zip(frames, dets, strict=True)):
+        c0 = time.process_time()
+        outs = tracker.update(det, fr.t_s)
+        cpu.append(time.process_time() - c0)
+        truth = fr.truth
+        req = [t for t in truth if _required(t)]
+        ign = [t for t in truth if not _required(t)]
+        gt_rows[k + 1] = [(mot_ids.setdefault(t.vehicle_id, len(mot_ids) + 1), t.box_px[0],
+                           t.box_px[1], t.box_px[2] - t.box_px[0], t.box_px[3] - t.box_px[1])
+                          for t in req]
+        boxes = np.array([o.box for o in outs]).reshape(-1, 4)
+        gt_req = np.array([t.box_px for t in req]).reshape(-1, 4)
+        gt_ign = np.array([t.box_px for t in ign]).reshape(-1, 4)
+        on_req = dict(_match(boxes, gt_req))  # tracker box index -> required gt index
+        rest = [i for i in range(len(outs)) if i not in on_req]
+        # a box on a vehicle nobody asked for (too hidden, too small) is neither hit nor miss,
+        # and neither is a box whose road point lies outside the evaluated range
+        drop = {rest[i] for i, _ in _match(boxes[rest], gt_ign, IGNORE_IOU)} if rest else set()
+        if rest:
+            pts = apply_homography(road_from_image,
+                                   np.array([outs[i].point_px for i in rest]).reshape(-1, 2))
+            far = np.linalg.norm(pts - camera_xy, axis=1) > RANGE_M + RANGE_MARGIN_M
+            drop |= {i for i, f in zip(rest, far, strict=True) if f}
+        tr_rows[k + 1] = [(o.track_id, o.box[0], o.box[1], o.box[2] - o.box[0],
+                           o.box[3] - o.box[1]) for i, o in enumerate(outs) if i not in drop]
+        if on_req:
+            idx = list(on_req)
+            pts = np.array([outs[i].point_px for i in idx])
+            located = roadmap.locate(apply_homography(road_from_image, pts))
+            for i, rp in zip(idx, located, strict=True):
+                t = req[on_req[i]]
+                if rp is None or rp.part.value != t.part:
+                    continue
+                pos_err.append(rp.distance_m + point_offset_m - t.distance_m)
+    m = mot_evaluate(gt_rows, tr_rows, range(1, len(frames) + 1))
+    m["pos_err_m"] = pos_err
+    m["track_cpu_ms_median"] = float(np.median(cpu) * 1e3) if cpu else math.nan
+    return m
+
+
+def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
+        log=print) -> dict[str, Any]:
+    import torch
+
+    from rampguide import config
+    from services.perception.camera import CameraSetup
+    from services.perception.model import Detector
+    from services.perception.roadmap import RoadMap
+    from sim.arm import geometry
+
+    torch.set_num_threads(1)
+    cfg = config.load()
+    base = CameraSetup.from_site_values(cfg.site_values).camera
+    detector = Detector(weights)
+    geo = geometry(cfg)
+    roadmap = RoadMap.from_site(cfg.site, geo)
+    fx = heldout_effects()
+
+    def detect_all(seq):
+        dets, cpu = [], []
+        for fr in seq:
+            c0 = time.process_time()
+            d = detector.detect(fr.image)
+            cpu.append(time.process_time() - c0)
+            dets.append(Detections(d.boxes.astype(float), d.scores.astype(float),
+                                   d.classes.astype(int), d.embeddings))
+        return dets, cpu
+
+    # the point offset, on a calibration sequence of its own
+    cam0 = heldout_camera(base, 0)
+    cal = render_sequence(cfg, CALIBRATION_SEED, cam0, fx, frames)
+    cal_dets, _ = detect_all(cal)
+    bits0 = (np.linalg.inv(cam0.homography()), roadmap, np.array([cam0.x_m, cam0.y_m]))
+    offsets = {}
+    for name, v in VARIANTS.items():
+        e = score_sequence(cal, cal_dets, v, bits0, 0.0)["pos_err_m"]
+        offsets[name] = -float(np.median(e)) if e else 0.0
+    log(f"point offsets measured on seed {CALIBRATION_SEED}: "
+        + ", ".join(f"{k} {v:+.2f} m" for k, v in offsets.items()))
+    per_variant: dict[str, list] = {k: [] for k in VARIANTS}
+    det_cpu: list[float] = []
+    for k, seed in enumerate(seeds):
+        cam = heldout_camera(base, k)
+        seq = render_sequence(cfg, seed, cam, fx, frames)
+        dets, cpu = detect_all(seq)
+        det_cpu += cpu
+        bits = (np.linalg.inv(cam.homography()), roadmap, np.array([cam.x_m, cam.y_m]))
+        for name, v in VARIANTS.items():
+            per_variant[name].append(score_sequence(seq, dets, v, bits, offsets[name]))
+        log(f"sequence seed {seed}: {len(seq)} frames, "
+            + ", ".join(f"{n} HOTA {r[-1]['HOTA']:.3f}" for n, r in per_variant.items()))
+    summary = {}
+    for name, res in per_variant.items():
+        errs = np.abs(np.concatenate([r["pos_err_m"] for r in res])) if res else np.zeros(0)
+        summary[name] = {
+            **{key: float(np.mean([r[key] for r in res])) for key in
+               ("HOTA", "MOTA", "IDF1", "DetA", "AssA", "recall", "precision")},
+            "IDSW": int(sum(r["IDSW"] for r in res)),
+            "pos_err_median_m": float(np.median(errs)) if errs.size else math.nan,
+            "pos_err_p90_m": float(np.percentile(errs, 90)) if errs.size else math.nan,
+            "point_offset_m": offsets[name],
+            "track_cpu_ms_median": float(np.median([r["track_cpu_ms_median"] for r in res])),
+        }
+    det_ms = float(np.median(det_cpu) * 1e3)
+    payload = {"variants": summary, "seeds": list(seeds), "frames_per_sequence": frames,
+               "detect_cpu_ms_median": det_ms, "range_m": RANGE_M,
+               "min_visibility": MIN_VISIBILITY, "calibration_seed": CALIBRATION_SEED}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(payload, indent=2))
+    table = markdown(payload)
+    (out / "table.md").write_text(table)
+    return {**payload, "table": table}
+
+
+def markdown(payload: dict) -> str:
+    cols = [("HOTA", "HOTA"), ("IDF1", "IDF1"), ("MOTA", "MOTA"), ("DetA", "DetA"),
+            ("AssA", "AssA"), ("IDSW", "ID switches"), ("recall", "recall"),
+            ("precision", "precision"), ("pos_err_median_m", "road pos. error median m"),
+            ("pos_err_p90_m", "p90 m"), ("point_offset_m", "point offset m"),
+            ("track_cpu_ms_median", "association ms/frame")]
+    lines = [f"Held-out seeds {payload['seeds']}, {payload['frames_per_sequence']} frames each "
+             f"(25 fps); vehicles within {payload['range_m']:g} m and at least "
+             f"{payload['min_visibility']:g} visible. Detection + embedding "
+             f"{payload['detect_cpu_ms_median']:.1f} ms CPU per frame (median, one thread).",
+             "", "| tracker | " + " | ".join(c[1] for c in cols) + " |",
+             "|---|" + "---|" * len(cols)]
+    for name, s in payload["variants"].items():
+        cells = []
+        for key, _ in cols:
+            v = s[key]
+            cells.append(str(v) if isinstance(v, int) else f"{v:.3f}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="rampguide eval tracking",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--weights", default=None, help="model weights (default: the committed)")
+    ap.add_argument("--frames", type=int, default=250, help="frames per sequence (default 250)")
+    ap.add_argument("--seeds", type=int, default=len(HELDOUT_SEEDS),
+                    help=f"held-out sequences (default {len(HELDOUT_SEEDS)})")
+    ap.add_argument("--out", type=Path, default=Path("out/eval/tracking"))
+    args = ap.parse_args(argv)
+    seeds = tuple(HELDOUT_SEEDS[0] + i for i in range(max(1, args.seeds)))
+    t0 = time.perf_counter()
+    try:
+        res = run(args.weights, args.out, args.frames, seeds,
+                  log=lambda s: print(s, file=sys.stderr))
+    except (OSError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(res["table"])
+    print(f"wrote {args.out}/table.md, metrics.json in {time.perf_counter() - t0:.0f} s",
+          file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

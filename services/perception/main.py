@@ -1,0 +1,119 @@
+"""Perception service: one camera's frames in, its detections and tracks out, on the bus.
+
+One process per camera (`rampguide perception --camera-id cam2 --source rtsp://...`); several
+run side by side on one machine, each publishing on its own camera's key expressions
+(`cam.frame`, `cam.detections`, `cam.tracks`). The work is services/perception/pipeline.py;
+this shell reads the source, paces a file like the camera it recorded, and publishes.
+
+Sources (services/perception/sources.py): a video file, an image folder, or an RTSP/HTTP stream;
+a dropped stream is reconnected with backoff and a frozen one held back, both logged and
+counted. A frame the pipeline refuses is counted and skipped; the service goes on.
+
+The camera's calibration (image -> road homography) is the site file's `camera.*` keys; a
+camera other than the site's own is described by a site file of its own (`--site`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+
+from rampguide import config, service
+from services.perception.core import TrackerInputError
+
+log = logging.getLogger("rampguide.perception")
+SERVICE = "perception"
+
+
+def build_pipeline(cfg: config.Config, weights: str | None, tracker_mode: str | None = None):
+    """The site's camera pipeline: the trained detector, the tracker, calibration, road map."""
+    from services.perception.camera import CameraSetup
+    from services.perception.core import Tracker, TrackerParams
+    from services.perception.model import Detector
+    from services.perception.pipeline import CameraPipeline
+    from services.perception.roadmap import RoadMap
+    from sim.arm import geometry
+
+    setup = CameraSetup.from_site_values(cfg.site_values)
+    fit = setup.fit()
+    p = cfg.params
+    detector = Detector(weights)
+    tracker = Tracker(TrackerParams(mode=tracker_mode or p["perception.tracker_mode"],
+                                    position_point=p["perception.position_point"]))
+    roadmap = RoadMap.from_site(cfg.site, geometry(cfg))
+    return setup, fit, CameraPipeline(setup.camera_id, detector, tracker, fit.road_from_image,
+                                      roadmap, site=cfg.site.name,
+                                      point_offset_m=p["perception.point_offset_m"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = service.parser("rampguide perception", __doc__.splitlines()[0])
+    ap.add_argument("--source", required=True,
+                    help="video file, image folder, or rtsp:// / http:// stream")
+    ap.add_argument("--weights", default=None, help="model weights (default: the committed)")
+    ap.add_argument("--tracker-mode", default=None, help="paper or default")
+    ap.add_argument("--fps", type=float, default=None,
+                    help="frame rate of a file or folder (default: the container's, or 25)")
+    ap.add_argument("--fast", action="store_true",
+                    help="a file as fast as it can be processed, not at its frame rate")
+    ap.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    args = service.parse(ap, argv)
+    started = service.start(args, log)
+    if started is None:
+        return 2
+    cfg, stop = started
+    from services.perception.sources import SourceError, open_source
+
+    try:
+        setup, fit, pipe = build_pipeline(cfg, args.weights, args.tracker_mode)
+        src = open_source(args.source, fps=args.fps, start_ns=time.time_ns())
+    except (SourceError, ValueError, OSError) as err:
+        log.error("%s", err)
+        return 2
+    log.info("perception %s: camera %s, source %s, calibration %.2f px rms over %d points",
+             args.instance, setup.camera_id, args.source, fit.rms_px,
+             len(setup.calibration_image_px))
+    from schemas.messages import CameraFrameMeta
+
+    bus = service.open_bus(args, SERVICE, cfg)
+    cam = setup.camera_id
+    wall0 = time.monotonic()
+    t0_ns = None
+    try:
+        while not stop.is_set():
+            frame = src.read()
+            if frame is None:
+                log.info("perception %s: source ended", args.instance)
+                break
+            if t0_ns is None:
+                t0_ns = frame.t_ns
+            if not args.fast and not getattr(src, "live", False):
+                ahead = (frame.t_ns - t0_ns) / 1e9 - (time.monotonic() - wall0)
+                if ahead > 0 and stop.wait(ahead):
+                    break
+            h, w = frame.image.shape[:2]
+            bus.publish("cam.frame", CameraFrameMeta(t_ns=frame.t_ns, camera_id=cam,
+                                                     frame_index=frame.index, width_px=w,
+                                                     height_px=h), camera=cam)
+            try:
+                res = pipe.process(frame.image, frame.t_ns, frame.index)
+            except (TrackerInputError, ValueError) as err:
+                pipe.counters.bad_frames += 1
+                log.warning("perception %s: frame %d refused: %s", args.instance, frame.index,
+                            err)
+                continue
+            bus.publish("cam.detections", res.detections, camera=cam)
+            bus.publish("cam.tracks", res.tracks, camera=cam)
+            if args.max_frames is not None and pipe.counters.frames >= args.max_frames:
+                break
+    finally:
+        src.close()
+        bus.close()
+        log.info("perception %s stopped: %s; source %s", args.instance,
+                 dataclasses.asdict(pipe.counters), dataclasses.asdict(src.counters))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
