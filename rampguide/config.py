@@ -219,6 +219,12 @@ PARAM_KEYS: tuple[Key, ...] = (
         "guided arm: denoising mode between the noisy camera and guidance ('none': raw "
         "positions, speed by differencing; 'stream': the live denoise service's smoother)",
         choices=("none", "paper", "kalman_rts", "robust", "stream")),
+    Key("sim.perception.rate_hz", float,
+        "guided arm: camera frame rate, Hz; frames between two simulation steps see the "
+        "truth interpolated along the step (0: one sample per simulation step)", 0, 100),
+    Key("sim.perception.noise_corr_s", float,
+        "guided arm: correlation time of the position noise from frame to frame, s (AR(1); "
+        "0: independent per sample)", 0, 10),
     Key("sim.perception.q", float,
         "guided arm, mode 'stream': white-jerk spectral density of the smoother, m^2/s^5",
         0.001, 100),

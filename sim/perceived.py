@@ -1,10 +1,18 @@
 """Perceived trajectories for the guided arm: ground truth seen through a camera noise model and
 then a denoising mode, so the evaluation can measure what denoising is worth to guidance.
 
-Noise model, per vehicle and per simulation step: the station (m, 0 at the gore) plus Gaussian
-noise of std ``sim.perception.pos_noise_m``, and with probability ``sim.perception.outlier_rate``
-an outlier of 2-4 m (either sign) on top, as when a detection box jumps to a neighbour. The
-random stream is seeded with the run's seed.
+Noise model, per vehicle and per sample: the station (m, 0 at the gore) plus Gaussian noise of
+std ``sim.perception.pos_noise_m``, and with probability ``sim.perception.outlier_rate`` an
+outlier of 2-4 m (either sign) on top, as when a detection box jumps to a neighbour. The random
+stream is seeded with the run's seed.
+
+Samples: by default one per simulation step. With ``sim.perception.rate_hz`` > 0 the camera's
+frames fall on their own clock (frame k at k / rate_hz): the frames between two simulation steps
+see the truth interpolated linearly along the step (SUMO moves a vehicle at constant speed
+within a step in its default Euler update), so a 25 Hz camera gives the denoiser the 12 or 13
+samples per 0.5-s step it would give the live service. ``sim.perception.noise_corr_s`` > 0
+makes the Gaussian part AR(1) from frame to frame with that correlation time (a box that sits
+off the car for a few frames, camera shake), which independent samples would understate.
 
 Estimate at the current time, mode ``sim.perception.denoise``:
   none        the raw noisy position; speed by differencing the last two noisy samples and
@@ -75,13 +83,44 @@ class Perception:
         self.active = self.pos_noise_m > 0 or self.outlier_rate > 0
         self.rng = np.random.default_rng(seed)
         self.q = float(p["sim.perception.q"])
+        self.rate_hz = float(p["sim.perception.rate_hz"])
+        self.corr_s = float(p["sim.perception.noise_corr_s"])
         self.history: dict[str, deque[tuple[float, float]]] = {}
         self.smoothers: dict[str, StreamSmoother] = {}
+        self.last_truth: dict[str, tuple[float, float]] = {}  # vehicle -> (t, true station)
+        self.noise: dict[str, tuple[float, float]] = {}  # vehicle -> (t, Gaussian part) AR(1)
+        self.samples = 0
 
-    def _noisy(self, station: float) -> float:
+    def _gauss(self, vehicle_id: str, t_s: float) -> float:
+        e = float(self.rng.normal(0.0, self.pos_noise_m))
+        if self.corr_s > 0:
+            prev = self.noise.get(vehicle_id)
+            if prev is not None:
+                rho = math.exp(-max(t_s - prev[0], 0.0) / self.corr_s)
+                e = rho * prev[1] + math.sqrt(1.0 - rho * rho) * e
+            self.noise[vehicle_id] = (t_s, e)
+        return e
+
+    def _sample_times(self, vehicle_id: str, t_s: float, station: float
+                      ) -> list[tuple[float, float]]:
+        """(time, true station) of the samples taken of one vehicle up to t_s."""
+        prev = self.last_truth.get(vehicle_id)
+        self.last_truth[vehicle_id] = (t_s, station)
+        if self.rate_hz <= 0 or prev is None or t_s <= prev[0]:
+            return [(t_s, station)]
+        t0, s0 = prev
+        k0 = math.floor(t0 * self.rate_hz + 1e-9) + 1
+        k1 = math.floor(t_s * self.rate_hz + 1e-9)
+        out = []
+        for k in range(k0, k1 + 1):
+            tk = k / self.rate_hz
+            out.append((tk, s0 + (station - s0) * (tk - t0) / (t_s - t0)))
+        return out
+
+    def _noisy(self, station: float, vehicle_id: str = "", t_s: float = 0.0) -> float:
         z = station
         if self.pos_noise_m > 0:
-            z += float(self.rng.normal(0.0, self.pos_noise_m))
+            z += self._gauss(vehicle_id, t_s)
         if self.outlier_rate > 0 and self.rng.random() < self.outlier_rate:
             size = float(self.rng.uniform(OUTLIER_MIN_M, OUTLIER_MAX_M))
             z += size if self.rng.random() < 0.5 else -size
@@ -99,17 +138,20 @@ class Perception:
         for v in snapshot:
             seen.add(v.vehicle_id)
             hist = self.history.setdefault(v.vehicle_id, deque())
-            z = self._noisy(self.geo.station(v))
-            hist.append((t_s, z))
-            while hist and hist[0][0] < t_s - HISTORY_S:
-                hist.popleft()
             sm = None
             if self.mode == "stream":
                 sm = self.smoothers.get(v.vehicle_id)
                 if sm is None:
                     sm = self.smoothers[v.vehicle_id] = StreamSmoother(
                         q=self.q, meas_std_m=max(self.pos_noise_m, 0.05))
-                sm.update(t_s, z)
+            for tk, station in self._sample_times(v.vehicle_id, t_s, self.geo.station(v)):
+                z = self._noisy(station, v.vehicle_id, tk)
+                hist.append((tk, z))
+                self.samples += 1
+                if sm is not None:
+                    sm.update(tk, z)
+            while hist and hist[0][0] < t_s - HISTORY_S:
+                hist.popleft()
             if not estimate:
                 continue
             if sm is not None and len(hist) >= 3:
@@ -124,6 +166,8 @@ class Perception:
         for vid in [vid for vid in self.history if vid not in seen]:
             del self.history[vid]
             self.smoothers.pop(vid, None)
+            self.last_truth.pop(vid, None)
+            self.noise.pop(vid, None)
         return out
 
     def _estimate(self, hist: deque[tuple[float, float]],

@@ -130,6 +130,25 @@ PRESETS: dict[str, Sweep] = {
         fixed={"sim.mainline_vph": 2000.0},
         paper={},
     ),
+    "camera-rate": Sweep(
+        name="camera-rate", title="Guidance through the live denoiser when the camera samples "
+                                  "at 25 Hz (0.5 m, 2 % outliers), independent or correlated "
+                                  "noise",
+        axis_key="sim.ramp_vph", axis_label="ramp demand (veh/h)",
+        values=(200, 300, 400),
+        series=(Series("ground truth", {"sim.perception.pos_noise_m": 0.0,
+                                        "sim.perception.outlier_rate": 0.0}),
+                Series("stream, 25 Hz camera", {"sim.perception.pos_noise_m": 0.5,
+                                                "sim.perception.outlier_rate": 0.02,
+                                                "sim.perception.rate_hz": 25.0}),
+                Series("stream, 25 Hz, noise correlated 0.2 s",
+                       {"sim.perception.pos_noise_m": 0.5,
+                        "sim.perception.outlier_rate": 0.02,
+                        "sim.perception.rate_hz": 25.0,
+                        "sim.perception.noise_corr_s": 0.2})),
+        fixed={"sim.mainline_vph": 2000.0, "sim.perception.denoise": "stream"},
+        paper={},
+    ),
     "noise": Sweep(
         name="noise", title="Guidance through the live denoiser by camera noise level, ramp "
                             "300 veh/h (2 % outliers of 2-4 m on top)",

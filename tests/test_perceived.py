@@ -130,3 +130,59 @@ def test_short_guided_run_with_noise_and_robust_has_no_collision():
     assert res.collisions == 0
     assert res.advice_count > 0
     assert res.unfinished == 0
+
+
+def _rated(rate_hz: float, corr_s: float = 0.0, mode: str = "stream") -> config.Config:
+    return config.load(overrides=["sim.perception.pos_noise_m=0.5",
+                                  "sim.perception.outlier_rate=0.02",
+                                  f"sim.perception.denoise={mode}",
+                                  f"sim.perception.rate_hz={rate_hz}",
+                                  f"sim.perception.noise_corr_s={corr_s}"])
+
+
+def test_camera_rate_samples_on_its_own_clock_along_the_interpolated_truth():
+    cfg = _rated(25.0, mode="none").with_overrides({"sim.perception.pos_noise_m": 0.0,
+                                                    "sim.perception.outlier_rate": 1e-6})
+    p = Perception(cfg, seed=1)
+    for k in range(1, 5):
+        t = k * STEP_S
+        p.observe([VehicleState("m1", Part.MAINLINE, 100.0 + 20.0 * t, 20.0, 0.0, 0, False,
+                                5.0)], t)
+    hist = list(p.history["m1"])
+    # the first step is one sample; then frames k / 25 s in (t_prev, t]: 12 or 13 per step
+    assert len(hist) == 1 + 13 + 12 + 13
+    times = np.array([h[0] for h in hist])
+    assert np.allclose(np.diff(times[1:]), 0.04)
+    assert times[1] == pytest.approx(0.52) and times[-1] == pytest.approx(2.0)
+    # the interpolated truth moves at the vehicle's speed (outliers aside)
+    xs = np.array([h[1] for h in hist])
+    slope = np.diff(xs[1:]) / 0.04
+    assert float(np.median(slope)) == pytest.approx(20.0, abs=1e-6)
+
+
+def test_a_faster_camera_gives_the_stream_smoother_a_better_speed():
+    errs = {}
+    for rate in (0.0, 25.0):
+        cfg = _rated(rate)
+        _, speed = _straight_line(Perception(cfg, seed=5), cfg)
+        errs[rate] = math.sqrt(float(np.mean(speed[20:] ** 2)))
+    assert errs[25.0] < 0.8 * errs[0.0]  # measured 0.38 against 0.53 m/s
+
+
+def test_correlated_noise_keeps_its_spread_and_correlates_frame_to_frame():
+    cfg = _rated(25.0, corr_s=0.5, mode="none").with_overrides(
+        {"sim.perception.outlier_rate": 0.0, "sim.perception.pos_noise_m": 0.5})
+    p = Perception(cfg, seed=2)
+    truth_at = {}
+    for k in range(1, 241):
+        t = k * STEP_S
+        truth_at[t] = 100.0 + 20.0 * t
+        p.observe([VehicleState("m1", Part.MAINLINE, truth_at[t], 20.0, 0.0, 0, False, 5.0)], t)
+    hist = list(p.history["m1"])
+    t0 = hist[0][0]
+    e = np.array([x - (p.geo.station(VehicleState("m1", Part.MAINLINE, 100.0 + 20.0 * t,
+                                                  20.0, 0.0, 0, False, 5.0)))
+                  for t, x in hist if t > t0])
+    assert abs(float(np.std(e)) - 0.5) < 0.12
+    lag1 = float(np.corrcoef(e[:-1], e[1:])[0, 1])
+    assert lag1 == pytest.approx(math.exp(-0.04 / 0.5), abs=0.05)
