@@ -23,6 +23,7 @@ after a warm-up; 'assoc' adds the cosine-similarity Hungarian assignment to the 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -31,8 +32,8 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
+from services.perception.core import TrackerParams
 from services.perception.model import (
-    SCORE_THRESHOLD,
     WEIGHTS_DIR,
     Detections,
     Detector,
@@ -64,27 +65,31 @@ def associate(prev: np.ndarray, cur: np.ndarray) -> int:
 
 
 def time_variant(make: Callable[[], object], frames: list[np.ndarray], repeats: int
-                 ) -> tuple[list[float], list[float], list[Detections]]:
+                 ) -> tuple[list[float], list[float], list[float], list[Detections]]:
     det = make()
     for fr in frames[:3]:
         det.detect(fr)  # warm-up: oneDNN picks and caches its kernels on the first calls
     detect_ms: list[float] = []
     chain_ms: list[float] = []
+    chain_cpu_ms: list[float] = []
     outputs: list[Detections] = []
     for r in range(repeats):
         prev = np.zeros((0, 1), np.float32)
         for fr in frames:
+            c0 = time.process_time()
             t0 = time.perf_counter()
             d = det.detect(fr)
             t1 = time.perf_counter()
             associate(prev, d.embeddings)
             t2 = time.perf_counter()
+            c2 = time.process_time()
             prev = d.embeddings
             detect_ms.append((t1 - t0) * 1e3)
             chain_ms.append((t2 - t0) * 1e3)
+            chain_cpu_ms.append((c2 - c0) * 1e3)
             if r == 0:
                 outputs.append(d)
-    return detect_ms, chain_ms, outputs
+    return detect_ms, chain_ms, chain_cpu_ms, outputs
 
 
 def render(seed: int, n: int) -> list[np.ndarray]:
@@ -114,7 +119,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seed", type=int, default=1003)
-    ap.add_argument("--score-threshold", type=float, default=SCORE_THRESHOLD)
+    ap.add_argument("--score-threshold", type=float, default=TrackerParams().low_score,
+                    help="the detector's threshold (default: the tracker's low_score, what the "
+                         "perception service runs)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     frames = render(args.seed, args.frames)
@@ -144,12 +151,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name}: not available ({err})")
     anchor_name = "fp32 eager (anchor)"
     anchor_ms = statistics.median(results[anchor_name][0])
-    anchor_out = results[anchor_name][2]
+    anchor_out = results[anchor_name][3]
     print()
     print("| variant | detect ms (median) | p90 ms | frames/s | x anchor | detect + assoc "
-          "frames/s | detections/frame | max score diff |")
-    print("|---|---|---|---|---|---|---|---|")
-    for name, (det_ms, chain_ms, outs) in results.items():
+          "frames/s | detect + assoc CPU ms (median) | frames/s by CPU | detections/frame | "
+          "max score diff |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name, (det_ms, chain_ms, cpu_ms, outs) in results.items():
         med = statistics.median(det_ms)
         p90 = float(np.percentile(det_ms, 90))
         chain = statistics.median(chain_ms)
@@ -161,8 +169,11 @@ def main(argv: list[str] | None = None) -> int:
         diff = (f"{max(diffs):.1e}" if diffs else "-") + (
             "" if same_count == len(outs) else f" ({len(outs) - same_count} frames differ in "
                                                "count)")
+        cpu = statistics.median(cpu_ms)
         print(f"| {name} | {med:.1f} | {p90:.1f} | {1000 / med:.0f} | x{anchor_ms / med:.2f} | "
-              f"{1000 / chain:.0f} | {n_det:.1f} | {diff} |")
+              f"{1000 / chain:.0f} | {cpu:.1f} | {1000 / cpu:.0f} | {n_det:.1f} | {diff} |")
+    print(f"\nload average while it ran: {os.getloadavg()[0]:.2f} (2 cores); wall time includes "
+          "waiting for a core, CPU time does not")
     return 0
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -88,6 +89,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     else:
         raise ConfigError(f"unknown sweep preset '{args.preset}'; presets: "
                           + ", ".join(PRESETS) + ", custom")
+    if args.series:
+        chosen = tuple(x for x in sweep.series if x.label in args.series)
+        unknown = set(args.series) - {x.label for x in sweep.series}
+        if unknown:
+            raise ConfigError(f"sweep '{sweep.name}': no series {sorted(unknown)}; its series: "
+                              + ", ".join(repr(x.label) for x in sweep.series))
+        sweep = dataclasses.replace(sweep, series=chosen)
     values = None
     if args.values:
         try:
@@ -240,7 +248,9 @@ def build_parser() -> argparse.ArgumentParser:
                + "; eval denoise: the denoising modes on synthetic and real trajectories"
                + "; eval tracking: the camera pipeline against rendered ground truth"
                + "; eval footage: the camera pipeline on the real highway videos"
-               + "; train perception: train the detector and embedding networks")
+               + "; train perception: train the detector and embedding networks"
+               + "; train site: fine-tune the detector on a site's own unlabelled video"
+               + "; sim camera: guidance fed from the rendered camera against ground truth")
     sub = parser.add_subparsers(dest="command", required=True)
 
     demo = sub.add_parser("demo", help="the closed loop on this machine (deploy/dataflow.toml) "
@@ -273,6 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--first-seed", type=int, default=1)
     sw.add_argument("--values", help="comma-separated values of the swept key")
     sw.add_argument("--axis", help="with preset custom: the key to sweep")
+    sw.add_argument("--series", action="append", default=[], metavar="LABEL",
+                    help="run only this series of the preset (repeatable)")
     sw.add_argument("--out", type=Path, default=None, help="output folder "
                                                            "(default out/sweeps/PRESET)")
     sw.set_defaults(func=cmd_sweep)
@@ -334,6 +346,14 @@ def main(argv: list[str] | None = None) -> int:
         from services.perception import footage
 
         return int(footage.main(argv[2:]) or 0)
+    if argv[:2] == ["sim", "camera"]:
+        from sim import camera_arm
+
+        return int(camera_arm.main(argv[2:]) or 0)
+    if argv[:2] == ["train", "site"]:
+        from services.perception import finetune
+
+        return int(finetune.main(argv[2:]) or 0)
     if argv[:2] == ["train", "perception"]:
         from services.perception import train
 

@@ -73,7 +73,9 @@ class TrackerParams:
     """Similarity and cost thresholds are unitless in [0, 1]; times in seconds.
 
     min_similarity: paper mode, the cosine below which a pair is not a match.
-    high_score / low_score: detections at or above high_score are matched first and may start
+    low_score: detections scoring below it are ignored in both modes (the detector's threshold:
+        the pipeline runs the detector there).
+    high_score: default mode, detections at or above it are matched first and may start
         tracks; those between low_score and high_score only extend existing tracks.
     appearance_weight: share of appearance in the first-pass cost (the rest is 1 - IoU).
     max_cost: first-pass pairs costing more are not matched.
@@ -248,6 +250,11 @@ class Tracker:
         self._last_t = t_s
         self.counters.frames += 1
         self.counters.detections += len(det)
+        weak = det.scores < self.params.low_score
+        if np.any(weak):  # below the detector threshold: not a detection in either mode
+            keep = ~weak
+            det = Detections(det.boxes[keep], det.scores[keep], np.asarray(det.classes)[keep],
+                             det.embeddings[keep])
         if self.params.mode == "paper":
             matched = self._paper(det, t_s)
         else:

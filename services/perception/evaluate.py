@@ -55,6 +55,21 @@ VARIANTS = {
 }
 
 
+def variant_settings(paper_threshold: float | None = None,
+                     default_params: dict[str, float] | None = None) -> dict[str, dict]:
+    """Each variant's TrackerParams fields (low_score is its detector threshold). By default
+    every variant sees the same detections (TrackerParams' low_score); --tune replaces the
+    paper mode's threshold and the default tracker's settings with the tuning's choice."""
+    out = {}
+    for name, v in VARIANTS.items():
+        if v["mode"] == "paper":
+            out[name] = dict(v) if paper_threshold is None else {**v,
+                                                                 "low_score": paper_threshold}
+        else:
+            out[name] = {**v, **(default_params or {})}
+    return out
+
+
 def heldout_camera(base: Any, k: int) -> Any:
     """Poses unlike training's: the k-th held-out pole."""
     poses = [dict(dx=18.0, dy=-5.0, dh=3.0, dyaw=-9.0, dpitch=2.5),
@@ -162,8 +177,79 @@ def score_sequence(frames: list[Any], dets: list[Detections], variant: dict, pip
     return m
 
 
+def _filter(dets: list[Detections], threshold: float) -> list[Detections]:
+    """The detections scoring at least threshold (the same as running the detector there)."""
+    out = []
+    for d in dets:
+        k = d.scores >= threshold
+        out.append(Detections(d.boxes[k], d.scores[k], d.classes[k], d.embeddings[k]))
+    return out
+
+
+# The tuning grid: detector threshold and the default tracker's score split and cost gate.
+TUNE_GRID = {
+    "score_threshold": (0.1, 0.2, 0.3, 0.4),
+    "high_score": (0.3, 0.4, 0.5, 0.6),
+    "max_cost": (0.6, 0.7, 0.8),
+}
+TUNING_SEEDS = (9, 10, 11)  # not training's (1-8, 1001), nor the held-out ones (2001+, 2101)
+
+
+def tune(weights: str | None, frames: int, log=print) -> dict[str, Any]:
+    """Choose the detector threshold and the default tracker's high_score and max_cost by HOTA
+    on tuning sequences of their own (seeds TUNING_SEEDS, each through a camera and weather
+    drawn the way training draws them: services/perception/train.py's jitter_camera and
+    jitter_effects); the paper mode's best detector threshold likewise. Returns the choice and
+    every score. The site's own camera in its default weather was tried first and chose a
+    threshold (0.4) that held-out poses punish: it is the detector's easiest case."""
+    from rampguide import config
+    from services.perception.camera import CameraSetup
+    from services.perception.model import Detector
+    from services.perception.roadmap import RoadMap
+    from services.perception.train import jitter_camera, jitter_effects
+    from sim.arm import geometry
+
+    cfg = config.load()
+    base = CameraSetup.from_site_values(cfg.site_values).camera
+    detector = Detector(weights, score_threshold=min(TUNE_GRID["score_threshold"]))
+    roadmap = RoadMap.from_site(cfg.site, geometry(cfg))
+    seqs = []
+    for seed in TUNING_SEEDS:
+        rng = np.random.default_rng([seed, 4242])
+        cam = jitter_camera(base, rng)
+        seq = render_sequence(cfg, seed, cam, jitter_effects(rng), frames)
+        dets = [detector.detect(fr.image) for fr in seq]
+        bits = (np.linalg.inv(cam.homography()), roadmap, np.array([cam.x_m, cam.y_m]))
+        seqs.append((seq, [Detections(d.boxes.astype(float), d.scores.astype(float),
+                                      d.classes.astype(int), d.embeddings) for d in dets],
+                     bits))
+    scores: list[dict[str, Any]] = []
+    for thr in TUNE_GRID["score_threshold"]:
+        for mode, grid in (("paper", [(None, None)]),
+                           ("default", [(h, c) for h in TUNE_GRID["high_score"]
+                                        for c in TUNE_GRID["max_cost"]])):
+            for high, cost in grid:
+                if high is not None and high < thr:
+                    continue
+                v = dict(mode=mode, position_point="contact", low_score=thr)
+                if high is not None:
+                    v.update(high_score=high, max_cost=cost)
+                hota = float(np.mean([score_sequence(seq, _filter(d, thr), v, bits, 0.0)["HOTA"]
+                                      for seq, d, bits in seqs]))
+                scores.append({"mode": mode, "score_threshold": thr, "high_score": high,
+                               "max_cost": cost, "HOTA": hota})
+    best = {m: max((r for r in scores if r["mode"] == m), key=lambda r: r["HOTA"])
+            for m in ("paper", "default")}
+    log("tuning on seeds " + ", ".join(map(str, TUNING_SEEDS)) + ": "
+        + "; ".join(f"{m} HOTA {b['HOTA']:.3f} at threshold {b['score_threshold']:g}"
+                    + (f", high_score {b['high_score']:g}, max_cost {b['max_cost']:g}"
+                       if m == "default" else "") for m, b in best.items()))
+    return {"seeds": list(TUNING_SEEDS), "frames": frames, "best": best, "grid": scores}
+
+
 def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
-        log=print) -> dict[str, Any]:
+        log=print, *, paper_threshold: float | None = None,
+        default_params: dict[str, float] | None = None) -> dict[str, Any]:
     import torch
 
     from rampguide import config
@@ -175,7 +261,10 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
     torch.set_num_threads(1)
     cfg = config.load()
     base = CameraSetup.from_site_values(cfg.site_values).camera
-    detector = Detector(weights)
+    variants = variant_settings(paper_threshold, default_params)
+    thresholds = {name: TrackerParams(**v).low_score for name, v in variants.items()}
+    # the detector runs once at the lowest threshold; each variant keeps what it would see
+    detector = Detector(weights, score_threshold=min(thresholds.values()))
     geo = geometry(cfg)
     roadmap = RoadMap.from_site(cfg.site, geo)
     fx = heldout_effects()
@@ -196,12 +285,12 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
     cal_dets, _ = detect_all(cal)
     bits0 = (np.linalg.inv(cam0.homography()), roadmap, np.array([cam0.x_m, cam0.y_m]))
     offsets = {}
-    for name, v in VARIANTS.items():
-        e = score_sequence(cal, cal_dets, v, bits0, 0.0)["pos_err_m"]
+    for name, v in variants.items():
+        e = score_sequence(cal, _filter(cal_dets, thresholds[name]), v, bits0, 0.0)["pos_err_m"]
         offsets[name] = -float(np.median(e)) if e else 0.0
     log(f"point offsets measured on seed {CALIBRATION_SEED}: "
         + ", ".join(f"{k} {v:+.2f} m" for k, v in offsets.items()))
-    per_variant: dict[str, list] = {k: [] for k in VARIANTS}
+    per_variant: dict[str, list] = {k: [] for k in variants}
     det_cpu: list[float] = []
     for k, seed in enumerate(seeds):
         cam = heldout_camera(base, k)
@@ -209,8 +298,9 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
         dets, cpu = detect_all(seq)
         det_cpu += cpu
         bits = (np.linalg.inv(cam.homography()), roadmap, np.array([cam.x_m, cam.y_m]))
-        for name, v in VARIANTS.items():
-            per_variant[name].append(score_sequence(seq, dets, v, bits, offsets[name]))
+        for name, v in variants.items():
+            per_variant[name].append(score_sequence(seq, _filter(dets, thresholds[name]), v,
+                                                    bits, offsets[name]))
         log(f"sequence seed {seed}: {len(seq)} frames, "
             + ", ".join(f"{n} HOTA {r[-1]['HOTA']:.3f}" for n, r in per_variant.items()))
     summary = {}
@@ -223,6 +313,7 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
             "pos_err_median_m": float(np.median(errs)) if errs.size else math.nan,
             "pos_err_p90_m": float(np.percentile(errs, 90)) if errs.size else math.nan,
             "point_offset_m": offsets[name],
+            "score_threshold": thresholds[name],
             "track_cpu_ms_median": float(np.median([r["track_cpu_ms_median"] for r in res])),
         }
     det_ms = float(np.median(det_cpu) * 1e3)
@@ -265,12 +356,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=len(HELDOUT_SEEDS),
                     help=f"held-out sequences (default {len(HELDOUT_SEEDS)})")
     ap.add_argument("--out", type=Path, default=Path("out/eval/tracking"))
+    ap.add_argument("--tune", action="store_true",
+                    help="first choose the detector threshold and tracker gates on tuning "
+                         f"sequences of their own (seeds {TUNING_SEEDS}, cameras drawn as in "
+                         "training) and score the held-out ones with that choice")
     args = ap.parse_args(argv)
     seeds = tuple(HELDOUT_SEEDS[0] + i for i in range(max(1, args.seeds)))
     t0 = time.perf_counter()
+
+    def log(s: str) -> None:
+        print(s, file=sys.stderr)
+
     try:
-        res = run(args.weights, args.out, args.frames, seeds,
-                  log=lambda s: print(s, file=sys.stderr))
+        paper_thr = default_params = None
+        tuned = None
+        if args.tune:
+            tuned = tune(args.weights, args.frames, log=log)
+            paper_thr = tuned["best"]["paper"]["score_threshold"]
+            b = tuned["best"]["default"]
+            default_params = {"low_score": b["score_threshold"],
+                              "high_score": b["high_score"], "max_cost": b["max_cost"]}
+        res = run(args.weights, args.out, args.frames, seeds, log=log,
+                  paper_threshold=paper_thr, default_params=default_params)
+        if tuned is not None:
+            (args.out / "tuning.json").write_text(json.dumps(tuned, indent=1))
     except (OSError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

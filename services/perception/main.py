@@ -38,9 +38,11 @@ def build_pipeline(cfg: config.Config, weights: str | None, tracker_mode: str | 
     setup = CameraSetup.from_site_values(cfg.site_values)
     fit = setup.fit()
     p = cfg.params
-    detector = Detector(weights)
-    tracker = Tracker(TrackerParams(mode=tracker_mode or p["perception.tracker_mode"],
-                                    position_point=p["perception.position_point"]))
+    mode = tracker_mode or p["perception.tracker_mode"]
+    params = TrackerParams(mode=mode, position_point=p["perception.position_point"])
+    # the detector runs at the tracker's lowest score: below it a box is no detection
+    detector = Detector(weights, score_threshold=params.low_score)
+    tracker = Tracker(params)
     roadmap = RoadMap.from_site(cfg.site, geometry(cfg))
     return setup, fit, CameraPipeline(setup.camera_id, detector, tracker, fit.road_from_image,
                                       roadmap, site=cfg.site.name,

@@ -1,30 +1,33 @@
 """Road-plane point (x, y m) -> the site's road coordinates (part, lane, distance along the part).
 
+The one map from the road plane to road coordinates: the camera pipeline places its boxes' contact
+points with it, and the RSU gateway's OBU binder (services/rsu_gateway/binding.py) places OBUs
+that report site x/y rather than a road position.
+
 The lanes are the site's network (the SUMO net file that sim/network.py builds from the site
-file, the same one the twin drives on): each lane a centre line in driving direction. A point is
-matched to the lane whose centre line is nearest, if it lies within that lane's half width plus
-a margin (a box's contact point is a little noisy); its distance is the arc length to the foot
-of the perpendicular. Parts and distances follow the same rule as the twin's snapshot
-(sim/arm.py): the merge edge's lane 0 is R3, its other lanes are the mainline.
+file, the same one the twin drives on, so the map and the twin agree to the centimetre; x along
+the mainline, 0 at the gore, the frame the site file's camera pose is given in): each lane a
+centre line in driving direction. A point is matched to the lane whose centre line is nearest,
+if it lies within that lane's half width plus a margin (a box's contact point is a little
+noisy), or, with max_offset_m, within that distance of it whatever the lane's width (an OBU's
+GNSS position is noisier); its distance is the arc length to the foot of the perpendicular,
+scaled to SUMO's nominal lane length. Parts and distances follow the same rule as the twin's
+snapshot (sim/arm.py): the merge edge's lane 0 is R3, its other lanes are the mainline.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 
 from services.guidance.core import Geometry, Part
+from sim.network import EDGE_MAIN_DOWN, EDGE_MAIN_UP, EDGE_MERGE, EDGE_R1, EDGE_R2
 
 __all__ = ["LaneShape", "RoadMap", "RoadPoint", "road_coordinates"]
-
-EDGE_MAIN_UP = "main_up"
-EDGE_MERGE = "merge"
-EDGE_MAIN_DOWN = "main_down"
-EDGE_R1 = "ramp_r1"
-EDGE_R2 = "ramp_r2"
 
 
 def road_coordinates(edge: str, lane: int, pos_m: float, geo: Geometry
@@ -66,12 +69,17 @@ class RoadPoint:
 
 
 class RoadMap:
-    def __init__(self, lanes: list[LaneShape], geo: Geometry, margin_m: float = 0.75) -> None:
+    """margin_m: how far outside a lane's edge a point still counts as on it; max_offset_m, if
+    given, replaces that rule: a point is on a lane within this distance of its centre line."""
+
+    def __init__(self, lanes: list[LaneShape], geo: Geometry, margin_m: float = 0.75,
+                 max_offset_m: float | None = None) -> None:
         if not lanes:
             raise ValueError("a road map needs at least one lane")
         self.lanes = lanes
         self.geo = geo
         self.margin_m = margin_m
+        self.max_offset_m = max_offset_m
         self._seg = []
         for ln in lanes:
             a, b = ln.shape[:-1], ln.shape[1:]
@@ -83,7 +91,9 @@ class RoadMap:
             self._seg.append((a, d, seg_len, s0))
 
     @classmethod
-    def from_net_file(cls, path: Path | str, geo: Geometry) -> RoadMap:
+    def from_net_file(cls, path: Path | str, geo: Geometry, **kw: float | None) -> RoadMap:
+        """The lanes of a SUMO network file (plain XML, read without SUMO); junction internals
+        are left out. kw: RoadMap's margin_m, max_offset_m."""
         root = ET.parse(path).getroot()
         lanes = []
         for edge in root.iter("edge"):
@@ -98,16 +108,17 @@ class RoadMap:
                     lanes.append(LaneShape(edge.get("id", ""), int(ln.get("index", "0")), pts,
                                            float(ln.get("width", "3.2")),
                                            nominal / arc if arc > 0 else 1.0))
-        return cls(lanes, geo)
+        return cls(lanes, geo, **kw)
 
     @classmethod
-    def from_site(cls, site, geo: Geometry) -> RoadMap:
+    def from_site(cls, site, geo: Geometry, **kw: float | None) -> RoadMap:
+        """Build the site's network (netconvert, about a second) and read its lanes."""
         import tempfile
 
         from sim.network import build_network
 
         with tempfile.TemporaryDirectory(prefix="rampguide-roadmap-") as tmp:
-            return cls.from_net_file(build_network(site, Path(tmp) / "site.net.xml"), geo)
+            return cls.from_net_file(build_network(site, Path(tmp) / "site.net.xml"), geo, **kw)
 
     def locate(self, xy_m: np.ndarray) -> list[RoadPoint | None]:
         """Road coordinates of each point (n, 2), None where no lane is near enough."""
@@ -126,7 +137,9 @@ class RoadMap:
             cross = d[k, 0] * rel[rows, k, 1] - d[k, 1] * rel[rows, k, 0]
             lateral = np.sign(cross) * dmin
             along = (s0[k] + u[rows, k] * seg_len[k]) * ln.length_scale
-            ok = (dmin <= ln.width_m / 2 + self.margin_m) & (dmin < np.abs(best_lat))
+            reach = (ln.width_m / 2 + self.margin_m if self.max_offset_m is None
+                     else self.max_offset_m)
+            ok = (dmin <= reach) & (dmin < np.abs(best_lat))
             for i in np.flatnonzero(ok):
                 rc = road_coordinates(ln.edge, ln.index, float(along[i]), self.geo)
                 if rc is None:
@@ -134,3 +147,9 @@ class RoadMap:
                 best_lat[i] = lateral[i]
                 out[i] = RoadPoint(rc[0], rc[1], rc[2], float(lateral[i]))
         return out
+
+    def locate_one(self, x_m: float, y_m: float) -> RoadPoint | None:
+        """Road coordinates of one point, None off the road (or for a point that is not finite)."""
+        if not (math.isfinite(x_m) and math.isfinite(y_m)):
+            return None
+        return self.locate(np.array([[x_m, y_m]]))[0]

@@ -2,6 +2,8 @@
 roadside camera (sim/render.py), and the held-out detection score.
 
     python -m services.perception.train --out services/perception/weights/ [--minutes M] [--seed S]
+        [--init WEIGHTS]   (start from trained weights; services/perception/finetune.py
+                            fine-tunes them on a real site's pseudo-labelled video)
 
 Data: for each training seed one SUMO arm (demand drawn around the site's), seen through several
 cameras at once: the site's own camera and cameras whose pose, field of view, sun and realism
@@ -32,7 +34,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +52,7 @@ from services.perception.model import (
     PerceptionModel,
     count_parameters,
     export_torchscript,
+    load_model,
     save_model,
 )
 
@@ -60,8 +63,11 @@ __all__ = [
     "evaluate",
     "main",
     "match_detections",
+    "pseudo_label_table",
     "render_dataset",
+    "to_detector_px",
     "train",
+    "upscale_frame",
 ]
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -83,6 +89,8 @@ EVAL_IOU = 0.5
 DONT_CARE_IOU = 0.25
 
 LABEL_COLUMNS = ("frame", "id", "x1", "y1", "x2", "y2", "visibility", "in_image")
+# Width the detector sees a real clip at (services/perception/footage.py upscales to this).
+SITE_WIDTH_PX = 640
 
 
 # -- configuration --------------------------------------------------------------------------------
@@ -168,6 +176,59 @@ class Dataset:
         return cls(np.stack(frames), np.asarray(labels, dtype=np.float64).reshape(-1, 8),
                    np.asarray(index, dtype=np.int64))
 
+    @classmethod
+    def from_pseudo_labels(cls, frames: Sequence[np.ndarray],
+                           boxes: Mapping[int, Sequence[Sequence[float]]], *,
+                           width_px: int = SITE_WIDTH_PX, pair_every: int = 2,
+                           max_gap_frames: int = 3) -> Dataset:
+        """From a fixed camera's frames (frames[k] is frame k of the clip, as read) and
+        pseudo-labels of them (services/perception/bootstrap.py: PseudoLabels.boxes, frame index
+        -> rows of track id, x1, y1, x2, y2 in the frame's pixels).
+
+        Frames are upscaled to width_px as the detector sees them (upscale_frame) and the boxes
+        mapped with them (to_detector_px). A pseudo-labelled box is a positive (visibility and
+        in-image share 1: neither is known); where a kept track has a gap between its first and
+        last box (its blob merged with a neighbour's, or the tracker missed it), its box
+        interpolated from the neighbouring frames is a 'don't care' row (visibility 0: neither
+        positive nor negative, and not used by the identity loss), so that a vehicle known to be
+        there is not taught as background. Ids are the track ids: one id is one vehicle over
+        the whole clip, so both frames of a pair name it alike.
+
+        Pairs: from the first labelled frame on, every pair_every frames, frame i with frame
+        i + 1, i + 2, ..., i + max_gap_frames in turn (within the frames given). Only frames in
+        a pair are kept."""
+        if pair_every < 1 or max_gap_frames < 1:
+            raise ValueError("pair_every and max_gap_frames must be >= 1")
+        n = len(frames)
+        table = pseudo_label_table(boxes, n)
+        labelled = sorted(k for k in boxes if 0 <= k < n and len(boxes[k]))
+        pairs_src: list[tuple[int, int]] = []
+        if labelled:
+            for j, a in enumerate(range(labelled[0], n, pair_every)):
+                b = a + 1 + j % max_gap_frames
+                if b < n:
+                    pairs_src.append((a, b))
+        used = sorted({k for pr in pairs_src for k in pr})
+        where = {k: i for i, k in enumerate(used)}
+        images, rows = [], []
+        for k in used:
+            img = upscale_frame(frames[k], width_px)
+            images.append(img)
+            t = table.get(k)
+            if t is None or not len(t):
+                continue
+            xy = to_detector_px(t[:, 1:5], frames[k].shape[:2], img.shape[:2])
+            for r, box in zip(t, xy, strict=True):
+                rows.append([where[k], r[0], *box, r[5], 1.0])
+        if images:
+            stacked = np.stack(images)
+        else:
+            h, w = frames[0].shape[:2] if n else (0, 0)
+            stacked = np.zeros((0, int(round(h * width_px / max(w, 1))), width_px, 3), np.uint8)
+        return cls(stacked, np.asarray(rows, dtype=np.float64).reshape(-1, 8),
+                   np.asarray([[where[a], where[b]] for a, b in pairs_src],
+                              dtype=np.int64).reshape(-1, 2))
+
     def save(self, folder: Path) -> None:
         folder.mkdir(parents=True, exist_ok=True)
         np.save(folder / "frames.npy", self.frames)
@@ -177,6 +238,50 @@ class Dataset:
     def load(cls, folder: Path) -> Dataset:
         meta = np.load(folder / "labels.npz")
         return cls(np.load(folder / "frames.npy", mmap_mode="r"), meta["labels"], meta["pairs"])
+
+
+def upscale_frame(image: np.ndarray, width_px: int = SITE_WIDTH_PX) -> np.ndarray:
+    """A frame resized to width_px wide, aspect kept (bilinear), as footage.py feeds the
+    detector."""
+    h, w = image.shape[:2]
+    if w == width_px:
+        return np.ascontiguousarray(image)
+    size = (width_px, int(round(h * width_px / w)))
+    return cv2.resize(image, size, interpolation=cv2.INTER_LINEAR)
+
+
+def to_detector_px(boxes: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int]
+                   ) -> np.ndarray:
+    """x1, y1, x2, y2 boxes from a frame of src_hw pixels to the same frame resized to dst_hw
+    (pixel-centre convention of camera.py, as cv2.resize maps pixels: u' + 0.5 = (u + 0.5) s)."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    sx, sy = dst_hw[1] / src_hw[1], dst_hw[0] / src_hw[0]
+    scale = np.array([sx, sy, sx, sy])
+    return (b + 0.5) * scale - 0.5
+
+
+def pseudo_label_table(boxes: Mapping[int, Sequence[Sequence[float]]], n_frames: int | None = None
+                       ) -> dict[int, np.ndarray]:
+    """Pseudo-labels (frame -> rows of track id, x1, y1, x2, y2) as frame -> (n, 6) arrays of
+    track id, x1, y1, x2, y2, visibility: 1 for a pseudo-labelled box, 0 for a 'don't care'
+    box interpolated where a track has no box between its first and last one (see
+    Dataset.from_pseudo_labels). Frames at or past n_frames are left out."""
+    tracks: dict[int, list[tuple[int, np.ndarray]]] = {}
+    out: dict[int, list[list[float]]] = {}
+    for k in sorted(boxes):
+        if n_frames is not None and not 0 <= k < n_frames:
+            continue
+        for r in boxes[k]:
+            tid = int(r[0])
+            box = np.asarray(r[1:5], dtype=np.float64)
+            tracks.setdefault(tid, []).append((k, box))
+            out.setdefault(k, []).append([tid, *box.tolist(), 1.0])
+    for tid, obs in tracks.items():
+        for (k0, b0), (k1, b1) in zip(obs, obs[1:], strict=False):
+            for k in range(k0 + 1, k1):
+                u = (k - k0) / (k1 - k0)
+                out.setdefault(k, []).append([tid, *((1 - u) * b0 + u * b1).tolist(), 0.0])
+    return {k: np.asarray(v, dtype=np.float64).reshape(-1, 6) for k, v in sorted(out.items())}
 
 
 def _label_row(frame: int, track_id: int, t: Any) -> list[float]:
@@ -561,7 +666,9 @@ class TrainResult:
 
 def train(ds: Dataset, tcfg: TrainConfig, model_cfg: ModelConfig | None = None, *,
           max_seconds: float | None = None, log: Callable[[str], None] | None = None,
-          log_every: int = 50) -> TrainResult:
+          log_every: int = 50, init: Path | str | None = None) -> TrainResult:
+    """init: a weights file (save_model's) to start from instead of a random initialisation
+    (fine-tuning); its model configuration is used, and model_cfg, if given, must equal it."""
     # Results are reproducible for a given thread count (the order of a convolution's sums
     # depends on it), so the thread count is part of the configuration.
     was_deterministic = torch.are_deterministic_algorithms_enabled()
@@ -569,7 +676,7 @@ def train(ds: Dataset, tcfg: TrainConfig, model_cfg: ModelConfig | None = None, 
     torch.use_deterministic_algorithms(True)
     torch.set_num_threads(tcfg.threads)
     try:
-        return _train(ds, tcfg, model_cfg, max_seconds, log, log_every)
+        return _train(ds, tcfg, model_cfg, max_seconds, log, log_every, init)
     finally:
         torch.use_deterministic_algorithms(was_deterministic)
         torch.set_num_threads(threads)
@@ -577,10 +684,15 @@ def train(ds: Dataset, tcfg: TrainConfig, model_cfg: ModelConfig | None = None, 
 
 def _train(ds: Dataset, tcfg: TrainConfig, model_cfg: ModelConfig | None,
            max_seconds: float | None, log: Callable[[str], None] | None,
-           log_every: int) -> TrainResult:
+           log_every: int, init: Path | str | None = None) -> TrainResult:
     torch.manual_seed(tcfg.seed)
     rng = np.random.default_rng([tcfg.seed, 7001])
-    model = PerceptionModel(model_cfg or ModelConfig())
+    if init is not None:
+        model = load_model(init)
+        if model_cfg is not None and model_cfg != model.cfg:
+            raise ValueError(f"{init}: its model configuration differs from the one asked for")
+    else:
+        model = PerceptionModel(model_cfg or ModelConfig())
     model.train()
     decay, no_decay = [], []
     for name, p in model.named_parameters():
@@ -826,12 +938,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="training seed (batches, init)")
     ap.add_argument("--steps", type=int, default=TrainConfig.steps)
     ap.add_argument("--threads", type=int, default=TrainConfig.threads)
+    ap.add_argument("--init", type=Path, default=None,
+                    help="start from these weights (a perception.pt) instead of random ones")
     ap.add_argument("--data-cache", type=Path, default=DATA_CACHE,
                     help="where rendered frames are cached (default out/perception-data)")
     ap.add_argument("--no-cache", action="store_true", help="render without caching")
     args = ap.parse_args(argv)
     if args.minutes <= 0 or args.steps < 1 or args.threads < 1:
         print("error: --minutes must be > 0, --steps and --threads >= 1", file=sys.stderr)
+        return 2
+    if args.init is not None and not args.init.is_file():
+        print(f"error: {args.init}: no such weights file", file=sys.stderr)
         return 2
 
     def log(msg: str) -> None:
@@ -849,11 +966,11 @@ def main(argv: list[str] | None = None) -> int:
     ds = Dataset(np.ascontiguousarray(ds.frames), ds.labels, ds.pairs)
     log(f"{len(ds.frames)} frames, {len(ds.pairs)} pairs, {len(ds.labels)} boxes "
         f"({int(_positive_rule(ds.labels).sum())} positive) in {render_s:.0f} s")
-    model_cfg = ModelConfig()
+    model_cfg = ModelConfig() if args.init is None else load_model(args.init).cfg
     log(f"training {tcfg.steps} steps of {tcfg.pairs_per_batch} frame pairs "
         f"({tcfg.crop_w_px}x{tcfg.crop_h_px} crops) on {args.threads} threads, "
         f"at most {args.minutes:g} min")
-    res = train(ds, tcfg, model_cfg, max_seconds=args.minutes * 60.0, log=log)
+    res = train(ds, tcfg, model_cfg, max_seconds=args.minutes * 60.0, log=log, init=args.init)
     log(f"trained {res.steps_done} steps in {res.seconds:.0f} s"
         + (" (stopped by --minutes)" if res.capped else ""))
     del ds
@@ -886,6 +1003,7 @@ def main(argv: list[str] | None = None) -> int:
                        "dnn2": count_parameters(res.model.dnn2),
                        "total": count_parameters(res.model)},
         "train_config": dataclasses.asdict(tcfg),
+        "init": str(args.init) if args.init is not None else None,
         "data_config": dataclasses.asdict(dcfg),
         "data_seeds": list(dcfg.train_seeds),
         "heldout_seed": dcfg.heldout_seed,

@@ -1,0 +1,338 @@
+"""`rampguide train site`: fine-tune the detector for a new fixed camera on its own video.
+
+    python -m services.perception.finetune --clip VIDEO [--out DIR] [--init WEIGHTS]
+        [--steps N] [--minutes M] [--seed S]
+
+The clip is split in time: its first TRAIN_SHARE of frames are pseudo-labelled (background
+subtraction and the tracker's temporal consistency, services/perception/bootstrap.py) and the
+detector is fine-tuned on them from --init (by default the committed weights); the rest is held
+out. On the held-out frames, before and after fine-tuning, are reported:
+
+* the detector's precision and recall at IoU 0.5 against the pseudo-labels of those frames.
+  Pseudo-labels are NOT ground truth: they miss vehicles that stand still or whose blobs
+  touch, and their boxes are blob boxes (shadows, loose edges). A detector can be right and
+  still be counted wrong. The held-out pseudo-labels come from one run over the whole clip (so
+  the background model has settled when the held-out part starts); the training labels from a
+  run over the training part alone, so nothing of the held-out part is trained on.
+* the tracker on the detector (as services/perception/footage.py runs it, frames upscaled to
+  the width the detector was trained at): tracks, and tracks of at least MIN_CROSSING_FRAMES
+  frames, with the pseudo-labels' own track count for comparison.
+
+Written to --out: perception.pt and perception.ts (the fine-tuned weights, as train.py writes
+them) and site.json (the report).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pickle
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from services.perception.bootstrap import BootstrapParams, pseudo_label
+from services.perception.footage import CLIPS, MIN_CROSSING_FRAMES, TRAIN_WIDTH_PX
+from services.perception.model import (
+    SCORE_THRESHOLD,
+    TORCHSCRIPT_FILE,
+    WEIGHTS_DIR,
+    WEIGHTS_FILE,
+    Detector,
+    export_torchscript,
+    load_model,
+    save_model,
+)
+from services.perception.train import (
+    ROOT,
+    Dataset,
+    TrainConfig,
+    match_detections,
+    pseudo_label_table,
+    to_detector_px,
+    train,
+    upscale_frame,
+)
+
+__all__ = ["FINETUNE", "TRAIN_SHARE", "heldout_scores", "main", "read_clip", "split_index"]
+
+TRAIN_SHARE = 0.7
+REPORT_FILE = "site.json"
+# From trained weights: a short warm-up and fewer steps than training from scratch
+# (train.TrainConfig), the rest alike. The synthetic-trained weights barely fire on real
+# footage, so the peak rate stays that of training from scratch (on the CCTV clip, 200 steps
+# at 2e-3 gave held-out precision / recall 0.70 / 0.36 against the pseudo-labels, at 1e-3
+# 0.69 / 0.32).
+FINETUNE = TrainConfig(steps=600, lr=2e-3, warmup_steps=30)
+DEFAULT_MINUTES = 8.0
+SWEEP_THRESHOLDS = (0.2, 0.3, 0.4, 0.5)
+IOUS = (0.5, 0.3)
+MIN_FRAMES = 100  # the background model's warm-up and a few tracks on either side of the split
+
+
+class ClipError(Exception):
+    pass
+
+
+def read_clip(path: Path, fps: float | None = None, max_frames: int | None = None
+              ) -> tuple[list[np.ndarray], float]:
+    """The frames of a video file as read (BGR) and its frame rate."""
+    from services.perception.sources import SourceError, open_source
+
+    try:
+        src = open_source(str(path), fps=fps)
+    except SourceError as err:
+        raise ClipError(f"{path}: cannot read the video ({err})") from err
+    frames = []
+    try:
+        for f in src:
+            frames.append(f.image)
+            if max_frames is not None and len(frames) >= max_frames:
+                break
+    finally:
+        src.close()
+    return frames, src.fps
+
+
+def split_index(n_frames: int, share: float = TRAIN_SHARE) -> int:
+    return int(round(n_frames * share))
+
+
+def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
+                   table: Mapping[int, np.ndarray], first: int, fps: float) -> dict[str, Any]:
+    """Scores of one weights file on frames[first:] against the pseudo-label table (frame ->
+    rows of pseudo_label_table: id, x1, y1, x2, y2, visibility; visibility 0 is 'don't care');
+    and the tracker run on those frames alone."""
+    from services.perception.core import Detections, Tracker, TrackerParams
+
+    lowest = min(SWEEP_THRESHOLDS)
+    detector = Detector(weights, score_threshold=lowest)
+    tracker = Tracker(TrackerParams())
+    counts = {(iou, thr): [0, 0, 0] for iou in IOUS for thr in SWEEP_THRESHOLDS}
+    lengths: dict[int, int] = {}
+    boxes_seen = 0
+    cpu = []
+    for k in range(first, len(frames)):
+        image = frames[k]
+        big = upscale_frame(image, TRAIN_WIDTH_PX)
+        c0 = time.process_time()
+        d = detector.detect(big)
+        cpu.append(time.process_time() - c0)
+        rows = table.get(k, np.zeros((0, 6)))
+        gt = to_detector_px(rows[:, 1:5], image.shape[:2], big.shape[:2])
+        required = rows[:, 5] > 0.5
+        for (iou, thr), c in counts.items():
+            keep = d.scores >= thr
+            matched, counted = match_detections(d.boxes[keep], d.scores[keep], gt, required,
+                                                iou)
+            hits = (matched >= 0) & counted
+            c[0] += int(hits.sum())
+            c[1] += int((counted & (matched < 0)).sum())
+            c[2] += int(required.sum()) - int(hits.sum())
+        # The tracker as footage.run_clip feeds it: the detections at the detector's default
+        # threshold, in the frame's own pixels (footage._Scaled divides by the scale).
+        keep = d.scores >= SCORE_THRESHOLD
+        s = big.shape[1] / image.shape[1]
+        det = Detections(d.boxes[keep].astype(float) / s, d.scores[keep].astype(float),
+                         d.classes[keep].astype(int), d.embeddings[keep])
+        outs = tracker.update(det, k / fps)
+        boxes_seen += len(outs)
+        for o in outs:
+            lengths[o.track_id] = lengths.get(o.track_id, 0) + 1
+
+    def pr(c: list[int]) -> dict[str, Any]:
+        tp, fp, fn = c
+        return {"precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1),
+                "true_positives": tp, "false_positives": fp, "false_negatives": fn}
+
+    n = len(frames) - first
+    return {
+        "weights": str(weights),
+        "frames": n,
+        "detector": {
+            "score_threshold": SCORE_THRESHOLD,
+            **{f"iou_{iou:g}": pr(counts[(iou, SCORE_THRESHOLD)]) for iou in IOUS},
+            "by_score_threshold_iou_0.5": {f"{thr:g}": pr(counts[(0.5, thr)])
+                                           for thr in SWEEP_THRESHOLDS},
+            "cpu_ms_per_frame_median": float(np.median(cpu) * 1e3) if cpu else 0.0,
+        },
+        "tracker": {
+            "tracks": len(lengths),
+            "tracks_crossing": sum(1 for v in lengths.values() if v >= MIN_CROSSING_FRAMES),
+            "min_crossing_frames": MIN_CROSSING_FRAMES,
+            "track_length_median_frames": float(np.median(list(lengths.values())))
+            if lengths else 0.0,
+            "boxes_per_frame": boxes_seen / max(n, 1),
+        },
+    }
+
+
+def _reference_counts(table: Mapping[int, np.ndarray], first: int, n_frames: int
+                      ) -> dict[str, Any]:
+    lengths: dict[int, int] = {}
+    boxes = 0
+    for k in range(first, n_frames):
+        rows = table.get(k)
+        if rows is None:
+            continue
+        for r in rows[rows[:, 5] > 0.5]:
+            lengths[int(r[0])] = lengths.get(int(r[0]), 0) + 1
+            boxes += 1
+    return {"tracks": len(lengths),
+            "tracks_crossing": sum(1 for v in lengths.values() if v >= MIN_CROSSING_FRAMES),
+            "boxes": boxes,
+            "frames_with_labels": sum(1 for k in range(first, n_frames)
+                                      if k in table and (table[k][:, 5] > 0.5).any())}
+
+
+def _mask_arg(text: str) -> tuple[int, int, int, int]:
+    try:
+        x1, y1, x2, y2 = (int(v) for v in text.split(","))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected X1,Y1,X2,Y2 (pixels)") from err
+    return x1, y1, x2, y2
+
+
+def _error(msg: str) -> int:
+    print(f"error: {msg}", file=sys.stderr)
+    return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="rampguide train site",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--clip", type=Path, required=True, help="the site camera's video file")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="output folder (default out/perception-site/<clip stem>)")
+    ap.add_argument("--init", type=Path, default=WEIGHTS_DIR / WEIGHTS_FILE,
+                    help="weights to start from (default the committed ones)")
+    ap.add_argument("--steps", type=int, default=FINETUNE.steps)
+    ap.add_argument("--minutes", type=float, default=DEFAULT_MINUTES,
+                    help="wall-time cap of the training steps")
+    ap.add_argument("--seed", type=int, default=0, help="training seed (batches)")
+    ap.add_argument("--fps", type=float, default=None,
+                    help="frame rate (default: known clips' own, else the container's)")
+    ap.add_argument("--mask", type=_mask_arg, action="append", default=None,
+                    help="X1,Y1,X2,Y2 region the pseudo-labeller ignores (text overlay); "
+                         "repeatable (default: known clips' own, else none)")
+    ap.add_argument("--max-frames", type=int, default=None,
+                    help="use only the first N frames of the clip (quick checks)")
+    args = ap.parse_args(argv)
+    if args.steps < 1 or args.minutes <= 0:
+        return _error("--steps must be >= 1 and --minutes > 0")
+    clip: Path = args.clip
+    if not clip.is_file():
+        return _error(f"{clip}: no such clip")
+    init: Path = args.init
+    if not init.is_file():
+        return _error(f"{init}: no such weights file")
+    try:
+        init_cfg = load_model(init).cfg
+    except (OSError, RuntimeError, ValueError, KeyError, TypeError, EOFError,
+            pickle.UnpicklingError) as err:
+        return _error(f"{init}: cannot load weights ({type(err).__name__}: {err})")
+    known = CLIPS.get(clip.name, {})
+    fps = args.fps if args.fps is not None else known.get("fps")
+    mask = tuple(args.mask) if args.mask is not None else tuple(known.get("mask", ()))
+    out: Path = args.out or ROOT / "out" / "perception-site" / clip.stem
+
+    def log(msg: str) -> None:
+        print(msg, flush=True)
+
+    torch.set_num_threads(FINETUNE.threads)
+    t_start = time.perf_counter()
+    try:
+        frames, fps = read_clip(clip, fps, args.max_frames)
+    except ClipError as err:
+        return _error(str(err))
+    params = BootstrapParams(mask_boxes=mask)
+    if len(frames) < MIN_FRAMES:
+        return _error(f"{clip}: {len(frames)} readable frames, at least {MIN_FRAMES} needed")
+    n = len(frames)
+    split = split_index(n)
+    log(f"{clip}: {n} frames at {fps:g} fps; frames 0-{split - 1} for pseudo-labels and "
+        f"training, {split}-{n - 1} ({n - split} frames) held out")
+    pl_train = pseudo_label(iter(frames[:split]), params, fps=fps)
+    pl_all = pseudo_label(iter(frames), params, fps=fps)
+    reference = pseudo_label_table(pl_all.boxes, n)  # only frames >= split are scored
+    ds = Dataset.from_pseudo_labels(frames[:split], pl_train.boxes, width_px=TRAIN_WIDTH_PX)
+    n_pos = int((ds.labels[:, 6] > 0.5).sum())
+    log(f"pseudo-labels (training part): {pl_train.tracks_kept} tracks kept, "
+        f"{pl_train.tracks_dropped} dropped; dataset {len(ds.frames)} frames "
+        f"({ds.frames.shape[2]}x{ds.frames.shape[1]}), {len(ds.pairs)} pairs, {n_pos} boxes, "
+        f"{len(ds.labels) - n_pos} don't-care; {time.perf_counter() - t_start:.0f} s")
+    if len(ds.pairs) == 0 or n_pos == 0:
+        return _error(f"{clip}: no pseudo-labels in the training part (no moving vehicles?)")
+    ref_counts = _reference_counts(reference, split, n)
+
+    log("scoring the initial weights on the held-out part")
+    before = heldout_scores(init, frames, reference, split, fps)
+    tcfg = dataclasses.replace(FINETUNE, steps=args.steps, seed=args.seed)
+    log(f"fine-tuning {tcfg.steps} steps of {tcfg.pairs_per_batch} frame pairs from {init} "
+        f"(lr {tcfg.lr:g}), at most {args.minutes:g} min, {tcfg.threads} thread")
+    res = train(ds, tcfg, init_cfg, max_seconds=args.minutes * 60.0, log=log, init=init)
+    log(f"trained {res.steps_done} steps in {res.seconds:.0f} s"
+        + (" (stopped by --minutes)" if res.capped else ""))
+    out.mkdir(parents=True, exist_ok=True)
+    weights = out / WEIGHTS_FILE
+    save_model(res.model, weights)
+    export_torchscript(res.model, out / TORCHSCRIPT_FILE)
+    log("scoring the fine-tuned weights on the held-out part")
+    after = heldout_scores(weights, frames, reference, split, fps)
+
+    last = res.history[-50:]
+    report = {
+        "command": "rampguide train site " + " ".join(argv if argv is not None
+                                                     else sys.argv[1:]),
+        "torch": torch.__version__,
+        "clip": str(clip), "fps": fps, "frames": n, "mask_boxes": [list(m) for m in mask],
+        "train_frames": [0, split - 1], "heldout_frames": [split, n - 1],
+        "heldout_frame_count": n - split,
+        "note": "precision and recall are against pseudo-labels (background subtraction and "
+                "tracking), not ground truth: vehicles they miss count as false alarms, their "
+                "loose blob boxes as misses",
+        "init": str(init),
+        "bootstrap_params": dataclasses.asdict(params),
+        "pseudo_labels_train": {"tracks_kept": pl_train.tracks_kept,
+                                "tracks_dropped": pl_train.tracks_dropped,
+                                "labelled_frames": len(pl_train.boxes)},
+        "pseudo_labels_heldout": ref_counts,
+        "dataset": {"frames": len(ds.frames), "pairs": len(ds.pairs), "boxes": n_pos,
+                    "dont_care": len(ds.labels) - n_pos,
+                    "frame_hw": list(ds.frames.shape[1:3])},
+        "train_config": dataclasses.asdict(tcfg),
+        "steps_done": res.steps_done, "capped_by_minutes": res.capped,
+        "train_s": round(res.seconds, 1),
+        "total_s": round(time.perf_counter() - t_start, 1),
+        "final_losses_last_50_steps": {k: float(np.mean([h[k] for h in last]))
+                                       for k in (last[0] if last else {}) if k != "lr"},
+        "before": before, "after": after,
+        "files": {WEIGHTS_FILE: weights.stat().st_size,
+                  TORCHSCRIPT_FILE: (out / TORCHSCRIPT_FILE).stat().st_size},
+    }
+    (out / REPORT_FILE).write_text(json.dumps(report, indent=1) + "\n")
+
+    log(f"held-out part: frames {split}-{n - 1} ({n - split} frames; pseudo-labels there: "
+        f"{ref_counts['boxes']} boxes, {ref_counts['tracks']} tracks, "
+        f"{ref_counts['tracks_crossing']} of >= {MIN_CROSSING_FRAMES} frames)")
+    log("detector vs pseudo-labels (NOT ground truth), IoU 0.5, score >= "
+        f"{SCORE_THRESHOLD:g}:")
+    for name, r in (("before", before), ("after", after)):
+        d = r["detector"]["iou_0.5"]
+        t = r["tracker"]
+        log(f"  {name:6s} precision {d['precision']:.3f} recall {d['recall']:.3f} "
+            f"({d['true_positives']} hits, {d['false_positives']} false alarms, "
+            f"{d['false_negatives']} misses); tracker {t['tracks']} tracks, "
+            f"{t['tracks_crossing']} of >= {MIN_CROSSING_FRAMES} frames")
+    log(f"wrote {weights}, {out / TORCHSCRIPT_FILE}, {out / REPORT_FILE}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,90 @@
+"""The camera-fed guided arm (sim/camera_arm.py) on a short real run: SUMO, rendered frames, the
+committed detector, tracker, fusion, OBU binding by position and guidance in one process."""
+
+import math
+
+import pytest
+
+from rampguide import config
+from sim.camera_arm import CameraArmResult, run_camera_arm
+from sim.compare import fuel_saving
+from sim.runner import ArmResult, _Prepared, run_arm
+
+pytestmark = [pytest.mark.sumo, pytest.mark.slow]
+
+SEED = 1
+RATE_HZ = 10.0
+# A minute of simulated time in all: 20 s warm-up, 40 s window, at most 20 s of drain; a busy
+# ramp so that a handful of equipped vehicles pass the camera.
+SHORT = ["sim.warmup_s=20", "sim.window_s=40", "sim.drain_max_s=20", "sim.ramp_vph=600"]
+POS_MEDIAN_TOL_M = 1.5   # measured about 0.9-1.0 m
+POS_P90_TOL_M = 5.0      # measured about 3 m near the camera
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    cfg = config.load(overrides=SHORT)
+    prep = _Prepared(cfg, SEED, tmp_path_factory.mktemp("camera-arm"))
+    trace_base: dict = {}
+    trace_cam: dict = {}
+    base = run_arm(cfg, SEED, False, prepared=prep, trace=trace_base)
+    cam = run_camera_arm(cfg, SEED, camera_rate_hz=RATE_HZ, prepared=prep, trace=trace_cam)
+    return cfg, base, cam, trace_base, trace_cam
+
+
+def test_the_camera_chain_runs_end_to_end(runs):
+    _cfg, base, cam, _tb, _tc = runs
+    assert isinstance(cam, CameraArmResult) and isinstance(cam, ArmResult)
+    p = cam.perception
+    assert p["frames"] == pytest.approx(cam.sim_end_s * RATE_HZ, abs=1)
+    assert p["bad_frames"] == 0
+    assert p["detections"] > 2 * p["frames"], "the rendered traffic should be detected"
+    assert p["tracks"] > 0 and p["fused_vehicles"] > 0 and p["bindings"] >= 3
+    assert cam.set_size == base.set_size
+    assert math.isfinite(fuel_saving(base, cam))
+
+
+def test_the_camera_fed_arm_advises_the_equipped_vehicles_it_binds(runs):
+    _cfg, _base, cam, _tb, _tc = runs
+    p = cam.perception
+    assert cam.advised_vehicles >= 3, "ramp vehicles of the window should receive advice"
+    assert p["advice_delivered"] >= 20
+    assert p["delivered_share"] >= 0.9, p
+    # advice reaches the SUMO vehicle the fused track really follows
+    assert p["delivered_right_share"] >= 0.95, p
+    # the camera sees R2 from near its start (-100 m): advice starts on R2
+    assert -100.0 <= p["first_advice_station_median_m"] <= -20.0, p
+
+
+def test_the_advice_moves_the_equipped_vehicles(runs):
+    """The arms differ only by the advice applied, so a ramp vehicle driving differently from
+    the baseline is the advice at work."""
+    _cfg, _base, _cam, trace_base, trace_cam = runs
+    moved = 0
+    for vid, rows in trace_cam.items():
+        if not vid.startswith("r."):
+            continue
+        base_speed = {t: v for t, _road, _pos, v, _lane in trace_base.get(vid, [])}
+        diffs = [abs(v - base_speed[t]) for t, _road, _pos, v, _lane in rows if t in base_speed]
+        if diffs and max(diffs) > 1.0:
+            moved += 1
+    assert moved >= 2
+
+
+def test_fused_positions_agree_with_the_truth(runs):
+    _cfg, _base, cam, _tb, _tc = runs
+    p = cam.perception
+    assert p["pos_err_near_median_m"] <= POS_MEDIAN_TOL_M, p
+    assert p["pos_err_near_p90_m"] <= POS_P90_TOL_M, p
+    assert p["pos_err_bound_median_m"] <= POS_MEDIAN_TOL_M, p
+    # the camera sees nearly every vehicle from the start of R2 to past the end of the gore
+    for b in p["recall_by_station"]:
+        if -90.0 <= b["from_m"] and b["to_m"] <= 90.0 and b["true"] >= 10:
+            assert b["recall"] >= 0.85, b
+
+
+def test_no_collisions(runs):
+    _cfg, base, cam, _tb, _tc = runs
+    assert base.collisions == 0
+    assert cam.collisions == 0
+    assert cam.teleports == 0

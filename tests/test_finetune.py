@@ -1,0 +1,144 @@
+"""Site bootstrapping fine-tune (services/perception/finetune.py): the pseudo-label dataset of
+the real CCTV clip, a reproducible fine-tune from the committed weights, the command's files and
+its errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from services.perception import finetune
+from services.perception.bootstrap import BootstrapParams, pseudo_label
+from services.perception.model import WEIGHTS_DIR, WEIGHTS_FILE, Detector, load_model
+from services.perception.train import Dataset, pseudo_label_table, train
+
+CLIP = Path(__file__).resolve().parents[2] / "shared" / "data" / "video" / \
+    "highway_cctv_320x240_25fps.avi"
+OVERLAY = (0, 0, 130, 25)  # the CCTV clip's camera text, top left
+N_FRAMES = 120
+
+needs_clip = pytest.mark.skipif(not CLIP.is_file(), reason=f"shared clip {CLIP} is absent")
+
+
+@pytest.fixture(scope="module")
+def clip_part():
+    if not CLIP.is_file():
+        pytest.skip(f"shared clip {CLIP} is absent")
+    frames, fps = finetune.read_clip(CLIP, 25.0, max_frames=N_FRAMES)
+    pl = pseudo_label(iter(frames), BootstrapParams(mask_boxes=(OVERLAY,)), fps=fps)
+    return frames, pl
+
+
+@pytest.fixture(scope="module")
+def site_ds(clip_part) -> Dataset:
+    frames, pl = clip_part
+    return Dataset.from_pseudo_labels(frames, pl.boxes, width_px=640)
+
+
+@needs_clip
+def test_pseudo_label_dataset_has_upscaled_frames_labels_inside_and_matching_pair_ids(
+        clip_part, site_ds):
+    frames, pl = clip_part
+    ds = site_ds
+    assert len(frames) == N_FRAMES
+    assert ds.frames.shape[1:] == (480, 640, 3) and ds.frames.dtype == np.uint8
+    assert ds.labels.shape[1] == 8 and len(ds.pairs) >= 20
+    positive = ds.labels[:, 6] == 1.0
+    assert positive.sum() >= 100
+    # every label in the upscaled frame, with a real size
+    x1, y1, x2, y2 = ds.labels[:, 2:6].T
+    assert (x1 >= 0.5).all() and (y1 >= 0.5).all()
+    # (a blob box ends at x + width: half a source pixel past the last pixel centre)
+    assert (x2 <= 640.5 + 1e-9).all() and (y2 <= 480.5 + 1e-9).all()
+    assert (x2 - x1 >= 2).all() and (y2 - y1 >= 2).all()
+    # labels are the pseudo-labels scaled by 2 (pixel centres: u' = 2 u + 0.5)
+    first = min(pl.boxes)
+    row = pl.boxes[first][0]
+    k = int(np.flatnonzero(np.isin(ds.labels[:, 1], [row[0]]) & positive)[0])
+    assert ds.labels[k, 2:6] == pytest.approx([2 * v + 0.5 for v in row[1:]])
+    # pairs are 1-3 frames apart and name the same vehicle alike: a shared id's box moves by
+    # less than its own size (a blob cut by the image edge changes shape, so not always by
+    # little), and typically by a few pixels
+    shifts = []
+    for a, b in ds.pairs:
+        la, lb = ds.labels_of(int(a)), ds.labels_of(int(b))
+        la, lb = la[la[:, 6] == 1.0], lb[lb[:, 6] == 1.0]
+        for r in la:
+            m = lb[lb[:, 1] == r[1]]
+            if len(m):
+                ca = (r[2:4] + r[4:6]) / 2
+                cb = (m[0, 2:4] + m[0, 4:6]) / 2
+                shifts.append(float(np.linalg.norm(ca - cb)))
+                side = max(r[4] - r[2], r[5] - r[3], m[0, 4] - m[0, 2], m[0, 5] - m[0, 3])
+                assert shifts[-1] < side, (a, b, r, m)
+        assert len(set(la[:, 1])) == len(la)  # one box per id and frame
+    assert len(shifts) >= 2 * len(ds.pairs)
+    assert np.median(shifts) < 20.0
+    # the 'don't care' rows are interpolated inside their own track's span
+    table = pseudo_label_table(pl.boxes, N_FRAMES)
+    for f, rows in table.items():
+        for r in rows[rows[:, 5] == 0.0]:
+            frames_of = [g for g, rs in pl.boxes.items() if any(q[0] == r[0] for q in rs)]
+            assert min(frames_of) < f < max(frames_of)
+
+
+@needs_clip
+def test_fine_tune_from_the_committed_weights_is_reproducible(site_ds):
+    tcfg = dataclasses.replace(finetune.FINETUNE, steps=4, warmup_steps=2, seed=3)
+    init = WEIGHTS_DIR / WEIGHTS_FILE
+    a = train(site_ds, tcfg, init=init)
+    b = train(site_ds, tcfg, init=init)
+    start = load_model(init).state_dict()
+    sa, sb = a.model.state_dict(), b.model.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert a.history == b.history
+    assert all(np.isfinite(h["total"]) for h in a.history)
+    # it did start from the committed weights and moved from them
+    assert any(not torch.equal(sa[k], start[k]) for k in sa)
+    drift = max(float((sa[k].float() - start[k].float()).abs().max()) for k in sa
+                if sa[k].is_floating_point() and "running" not in k)
+    assert drift < 0.2
+
+
+@needs_clip
+def test_site_command_writes_loadable_weights_and_a_report(tmp_path, capsys):
+    out = tmp_path / "site"
+    rc = finetune.main(["--clip", str(CLIP), "--out", str(out), "--steps", "3",
+                        "--max-frames", "150", "--seed", "1"])
+    assert rc == 0
+    det = Detector(out / WEIGHTS_FILE)
+    assert len(det.detect(np.zeros((96, 160, 3), np.uint8)).scores) >= 0
+    report = json.loads((out / "site.json").read_text())
+    assert report["frames"] == 150 and report["heldout_frames"] == [105, 149]
+    assert report["heldout_frame_count"] == 45 and report["steps_done"] == 3
+    for side in ("before", "after"):
+        d = report[side]["detector"]["iou_0.5"]
+        assert 0.0 <= d["precision"] <= 1.0 and 0.0 <= d["recall"] <= 1.0
+        assert report[side]["frames"] == 45
+    assert "not ground truth" in report["note"]
+    text = capsys.readouterr().out
+    assert "NOT ground truth" in text and "before" in text and "after" in text
+
+
+def test_a_missing_clip_or_weights_is_exit_code_2_naming_the_file(tmp_path, capsys):
+    missing = tmp_path / "no_such_clip.avi"
+    assert finetune.main(["--clip", str(missing), "--out", str(tmp_path / "o")]) == 2
+    assert str(missing) in capsys.readouterr().err
+    clip = tmp_path / "clip.avi"
+    clip.write_bytes(b"not a video")
+    weights = tmp_path / "none.pt"
+    assert finetune.main(["--clip", str(clip), "--init", str(weights)]) == 2
+    assert str(weights) in capsys.readouterr().err
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not weights")
+    assert finetune.main(["--clip", str(clip), "--init", str(bad)]) == 2
+    assert str(bad) in capsys.readouterr().err
+    # an unreadable video
+    assert finetune.main(["--clip", str(clip), "--out", str(tmp_path / "o")]) == 2
+    assert str(clip) in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
