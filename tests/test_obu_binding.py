@@ -12,12 +12,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from schemas.messages import Trajectory
-from services.guidance.core import Geometry
+from services.guidance.core import Geometry, Part
+from services.perception.roadmap import LaneShape, RoadMap
 from services.rsu_gateway.binding import (
+    LANE_MAX_OFFSET_M,
     Binder,
     BindingConfig,
-    LaneLine,
-    LaneMap,
     ObuReport,
 )
 from services.rsu_gateway.protocol import ObuStatus
@@ -170,8 +170,9 @@ def test_cars_side_by_side_stay_unbound_unless_xy_gives_the_lane():
                        {"obu-1": report("obu-1", k, -300.0 + 0.3, 25.0, part="mainline")})
     assert by_road.vehicle_of == {} and by_road.counters.ambiguous == 5
 
-    lanes = LaneMap([LaneLine("mainline", 0, np.array([[-800.0, -5.25], [0.0, -5.25]])),
-                     LaneLine("mainline", 1, np.array([[-800.0, -1.75], [0.0, -1.75]]))])
+    lanes = RoadMap([LaneShape("main_up", 0, np.array([[-800.0, -5.25], [0.0, -5.25]]), 3.5),
+                     LaneShape("main_up", 1, np.array([[-800.0, -1.75], [0.0, -1.75]]), 3.5)],
+                    GEO, max_offset_m=LANE_MAX_OFFSET_M)
     by_xy = Binder(BindingConfig(confirm_reports=1), GEO, lanes)
     # GNSS puts it 0.6 m off the centre of lane 1 (the inner lane), 0.3 m ahead
     status = ObuStatus(x_m=-299.7, y_m=-1.15, speed_mps=25.0)
@@ -301,22 +302,73 @@ def test_identity_mode_binds_by_id_and_yields_to_the_operator():
     assert binder.obu_of == {}
 
 
-def test_lane_map_of_the_site_network_finds_parts_and_distances():
+@pytest.fixture(scope="module")
+def site_maps():
+    """The default site's lane map as the gateway builds it for its binder, and the road map as
+    the camera pipeline builds it (services/perception/main.py)."""
     pytest.importorskip("sumo")
     from rampguide import config
     from services.rsu_gateway.sitemap import site_lane_map
+    from sim.arm import geometry
 
-    lanes = site_lane_map(config.load().site)
+    cfg = config.load()
+    return site_lane_map(cfg.site, GEO), RoadMap.from_site(cfg.site, geometry(cfg))
+
+
+def test_lane_map_of_the_site_network_finds_parts_and_distances(site_maps):
+    lanes, _camera = site_maps
     # on the straight R2 of the default site (from (-99.6, -12.2) to (-1.5, -5.4))
-    part, lane, dist, off = lanes.locate(-50.6, -8.8)
-    assert (part, lane) == ("r2", 0) and abs(dist - 50.0) < 1.5 and off < 0.5
-    part, lane, dist, _ = lanes.locate(-400.0, -1.75)  # upstream mainline
-    assert (part, lane) == ("mainline", 0) and abs(dist - 400.0) < 1.5
-    part, lane, dist, _ = lanes.locate(80.0, -5.25)  # the merge lane, 80 m after the gore
-    assert part == "r3" and abs(dist - 80.0) < 2.0
-    part, lane, dist, _ = lanes.locate(80.0, -1.75)  # the mainline beside it
-    assert part == "mainline" and abs(dist - 880.0) < 2.0
-    assert lanes.locate(-400.0, 30.0) is None  # in the field
+    hit = lanes.locate_one(-50.6, -8.8)
+    assert (hit.part, hit.lane) == (Part.R2, 0) and abs(hit.distance_m - 50.0) < 1.5
+    assert abs(hit.lateral_m) < 0.5
+    hit = lanes.locate_one(-400.0, -1.75)  # upstream mainline
+    assert (hit.part, hit.lane) == ("mainline", 0) and abs(hit.distance_m - 400.0) < 1.5
+    hit = lanes.locate_one(80.0, -5.25)  # the merge lane, 80 m after the gore
+    assert hit.part == "r3" and abs(hit.distance_m - 80.0) < 2.0
+    hit = lanes.locate_one(80.0, -1.75)  # the mainline beside it
+    assert hit.part == "mainline" and abs(hit.distance_m - 880.0) < 2.0
+    assert lanes.locate_one(-400.0, 30.0) is None  # in the field
+    assert lanes.locate_one(math.nan, -1.75) is None
+
+
+def test_the_binder_and_the_cameras_place_a_point_on_the_same_road_coordinates(site_maps):
+    """One map from the road plane to road coordinates: an OBU reporting x/y is placed by the
+    binder exactly where the camera pipeline places a vehicle at that point. The binder only
+    reaches further off a lane's centre line (LANE_MAX_OFFSET_M, for GNSS error)."""
+    lanes, camera = site_maps
+    assert camera.geo == GEO
+    binder = Binder(BindingConfig(), GEO, lanes)
+    rng = np.random.default_rng(7)
+    shapes = np.concatenate([ln.shape for ln in camera.lanes])
+    points = [rng.uniform(shapes.min(axis=0) - 10, shapes.max(axis=0) + 10, size=(600, 2))]
+    for ln in camera.lanes:  # and points along every lane, across its width and beyond
+        k = rng.integers(0, len(ln.shape) - 1, 150)
+        t = rng.uniform(0, 1, 150)[:, None]
+        d = ln.shape[k + 1] - ln.shape[k]
+        normal = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.linalg.norm(d, axis=1)[:, None]
+        points.append(ln.shape[k] + t * d + rng.uniform(-4.5, 4.5, (150, 1)) * normal)
+    xy = np.concatenate(points)
+    seen_parts, beyond = set(), 0
+    for (x, y), cam in zip(xy, camera.locate(xy), strict=True):
+        obu = binder._report_position(ObuReport("obu-1", S, ObuStatus(x_m=float(x),
+                                                                    y_m=float(y))))
+        mine = lanes.locate_one(float(x), float(y))
+        assert (obu is None) == (mine is None)
+        if cam is None:
+            # off the road for the camera; the binder places it only near a lane's edge
+            assert mine is None or abs(mine.lateral_m) > 3.5 / 2 + camera.margin_m
+            beyond += mine is not None
+            continue
+        seen_parts.add(cam.part)
+        assert (mine.part, mine.lane) == (cam.part, cam.lane)
+        assert mine.distance_m == pytest.approx(cam.distance_m, abs=1e-6)
+        assert mine.lateral_m == pytest.approx(cam.lateral_m, abs=1e-6)
+        want = binder._report_position(ObuReport("obu-1", S, ObuStatus(
+            part=cam.part.value, distance_m=cam.distance_m)))
+        assert obu.path == want.path and obu.part is cam.part
+        assert obu.station_m == pytest.approx(want.station_m, abs=1e-6)
+        assert obu.lane == (cam.lane if cam.part is Part.MAINLINE else None)
+    assert seen_parts == set(Part) and beyond > 0
 
 
 @settings(max_examples=60, deadline=None)

@@ -10,14 +10,15 @@ is. Three ways to bind, in this order of precedence:
 * **identity** (mode "identity"): OBU X rides in vehicle X. This is the digital twin, whose
   equipped SUMO vehicles carry their OBU under their own id; no position is compared.
 * **by position** (mode "track"): each OBU reports where it is (road part and distance along it,
-  or site x/y that a LaneMap turns into road coordinates) and its speed in its registration and
-  heartbeats (1 Hz). The report is carried forward to the trajectories' time at the reported
-  speed and compared with every track in road coordinates (stations, 0 at the gore, as the
-  guidance core has them; R3 and the mainline beside it count as one corridor, because a
-  merging vehicle changes from one to the other and the two ends may see the change at
-  different times). A pair is possible only inside a gate (distance and speed); possible pairs
-  are assigned one to one by the Hungarian algorithm (scipy's linear_sum_assignment), so two
-  OBUs never share a vehicle and one OBU never has two, whatever the order of the OBUs.
+  or site x/y that the site's road map, services/perception/roadmap.py, turns into road
+  coordinates) and its speed in its registration and heartbeats (1 Hz). The report is carried
+  forward to the trajectories' time at the reported speed and compared with every track in road
+  coordinates (stations, 0 at the gore, as the guidance core has them; R3 and the mainline
+  beside it count as one corridor, because a merging vehicle changes from one to the other and
+  the two ends may see the change at different times). A pair is possible only inside a gate
+  (distance and speed); possible pairs are assigned one to one by the Hungarian algorithm
+  (scipy's linear_sum_assignment), so two OBUs never share a vehicle and one OBU never has two,
+  whatever the order of the OBUs.
 
 Hysteresis, because one wrong binding is worse than a late one (a driver would follow advice
 computed for the car in front):
@@ -44,10 +45,7 @@ then withdraws the advice that OBU shows.
 from __future__ import annotations
 
 import dataclasses
-import math
-import xml.etree.ElementTree as ET
 from collections.abc import Iterable, Mapping, Sequence
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -57,12 +55,16 @@ from scipy.sparse.csgraph import connected_components
 
 from schemas.messages import Trajectory
 from services.guidance.core import Geometry, Part, VehicleState
+from services.perception.roadmap import RoadMap
 from services.rsu_gateway.protocol import ObuStatus
 
-__all__ = ["MODES", "Binder", "BindingConfig", "BindingCounters", "BindingEvent", "LaneLine",
-           "LaneMap", "ObuReport", "RoadPosition"]
+__all__ = ["LANE_MAX_OFFSET_M", "MODES", "Binder", "BindingConfig", "BindingCounters",
+           "BindingEvent", "ObuReport", "RoadPosition"]
 
 MODES = ("identity", "track")
+# An OBU's x/y is on a lane within this of the lane's centre line (GNSS error; the camera
+# pipeline's rule, half the lane's width plus a margin, would lose OBUs at the road's edge).
+LANE_MAX_OFFSET_M = 3.5
 _RAMP = "ramp"
 _MAINLINE = "mainline"
 _BIG = 1e12
@@ -130,90 +132,6 @@ def _road(geo: Geometry, part: Part, distance_m: float, lane: int | None) -> Roa
     station = geo.station(VehicleState("", part, distance_m, 0.0))
     path = _MAINLINE if part is Part.MAINLINE else _RAMP
     return RoadPosition(path, station, part, lane if part is Part.MAINLINE else None)
-
-
-@dataclasses.dataclass(frozen=True)
-class LaneLine:
-    """One lane's centre line in site ground coordinates (m), in driving direction, and what it
-    is in road coordinates: the part, the lane (mainline lanes from the outer one, 0), the
-    distance along the part at its first point, and how many metres of the part one metre of
-    the line is (a drawn line and its nominal length differ a little at junctions)."""
-
-    part: Part
-    lane: int
-    points: np.ndarray
-    start_m: float = 0.0
-    scale: float = 1.0
-
-
-class LaneMap:
-    """Site x/y to road coordinates: the nearest lane centre line within max_offset_m."""
-
-    def __init__(self, lines: Sequence[LaneLine], max_offset_m: float = 3.5) -> None:
-        self.lines = list(lines)
-        self.max_offset_m = max_offset_m
-        seg_a, seg_b, owner, along0 = [], [], [], []
-        for i, ln in enumerate(self.lines):
-            pts = np.asarray(ln.points, dtype=float)
-            if pts.ndim != 2 or pts.shape[0] < 2 or pts.shape[1] != 2:
-                raise ValueError(f"lane line {i} needs at least two (x, y) points")
-            lengths = np.hypot(*(pts[1:] - pts[:-1]).T)
-            seg_a.append(pts[:-1])
-            seg_b.append(pts[1:])
-            owner.append(np.full(len(lengths), i))
-            along0.append(np.concatenate([[0.0], np.cumsum(lengths)[:-1]]))
-        self._a = np.concatenate(seg_a) if seg_a else np.zeros((0, 2))
-        self._b = np.concatenate(seg_b) if seg_b else np.zeros((0, 2))
-        self._owner = np.concatenate(owner) if owner else np.zeros(0, dtype=int)
-        self._along0 = np.concatenate(along0) if along0 else np.zeros(0)
-
-    def locate(self, x_m: float, y_m: float) -> tuple[Part, int, float, float] | None:
-        """(part, lane, distance along the part, offset from the centre line) of the nearest
-        lane, or None when no lane is within max_offset_m."""
-        if not len(self._a) or not (math.isfinite(x_m) and math.isfinite(y_m)):
-            return None
-        p = np.array([x_m, y_m])
-        d = self._b - self._a
-        len2 = np.maximum((d * d).sum(axis=1), 1e-12)
-        u = np.clip(((p - self._a) * d).sum(axis=1) / len2, 0.0, 1.0)
-        closest = self._a + d * u[:, None]
-        off = np.hypot(*(closest - p).T)
-        k = int(np.argmin(off))
-        if off[k] > self.max_offset_m:
-            return None
-        ln = self.lines[int(self._owner[k])]
-        along = self._along0[k] + u[k] * math.sqrt(len2[k])
-        return ln.part, ln.lane, ln.start_m + along * ln.scale, float(off[k])
-
-    @classmethod
-    def from_sumo_net(cls, net_file: Path | str,
-                      edges: Mapping[str, Sequence[tuple[str, int, float]]],
-                      max_offset_m: float = 3.5) -> LaneMap:
-        """The lane centre lines of a SUMO network file (plain XML, read without SUMO).
-
-        edges maps each edge id to what its lanes are, by lane index: (part, lane, distance
-        along the part where the edge starts). Edges not listed (junction internals) are left
-        out."""
-        root = ET.parse(net_file).getroot()
-        lines: list[LaneLine] = []
-        for edge in root.iter("edge"):
-            spec = edges.get(edge.get("id", ""))
-            if spec is None:
-                continue
-            for lane in edge.iter("lane"):
-                idx = int(lane.get("index", "0"))
-                if idx >= len(spec):
-                    continue
-                part_name, lane_no, offset_m = spec[idx]
-                pts = np.array([[float(c) for c in xy.split(",")[:2]]
-                                for xy in lane.get("shape", "").split()])
-                if len(pts) < 2:
-                    continue
-                drawn = float(np.hypot(*(pts[1:] - pts[:-1]).T).sum())
-                nominal = float(lane.get("length", drawn))
-                lines.append(LaneLine(Part(part_name), lane_no, pts, offset_m,
-                                      nominal / drawn if drawn else 1.0))
-        return cls(lines, max_offset_m)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -284,10 +202,12 @@ class Binder:
     """The binding of OBUs to vehicles. Feed it every trajectories message (update) with the
     radio's current OBU reports, tell it when OBUs leave between messages (sync_obus), and
     pass operator commands (bind, unbind); obu_of is the binding vehicle_id -> obu_id that the
-    radio's send() takes. Every change is returned as BindingEvents."""
+    radio's send() takes. Every change is returned as BindingEvents. lane_map places OBUs that
+    report x/y: the site's RoadMap, with max_offset_m=LANE_MAX_OFFSET_M as the gateway builds it
+    (services/rsu_gateway/sitemap.py)."""
 
     def __init__(self, config: BindingConfig, geo: Geometry,
-                 lane_map: LaneMap | None = None) -> None:
+                 lane_map: RoadMap | None = None) -> None:
         self.config = config
         self.geo = geo
         self.lane_map = lane_map
@@ -401,10 +321,9 @@ class Binder:
         if s.part is not None and s.distance_m is not None:
             return _road(self.geo, Part(s.part), s.distance_m, None)
         if s.x_m is not None and s.y_m is not None and self.lane_map is not None:
-            hit = self.lane_map.locate(s.x_m, s.y_m)
+            hit = self.lane_map.locate_one(s.x_m, s.y_m)
             if hit is not None:
-                part, lane, dist, _off = hit
-                return _road(self.geo, Part(part), dist, lane)
+                return _road(self.geo, hit.part, hit.distance_m, hit.lane)
         return None
 
     def _costs(self, obus: Sequence[tuple[str, RoadPosition, float | None, bool]],

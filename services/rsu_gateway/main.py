@@ -230,7 +230,7 @@ class GatewayService:
             try:
                 from services.rsu_gateway.sitemap import site_lane_map
 
-                lane_map = site_lane_map(self.cfg.site)
+                lane_map = site_lane_map(self.cfg.site, self.geo)
             except Exception as e:  # no SUMO on this machine: such OBUs bind only explicitly
                 log.error("no lane map for OBUs reporting x/y (%s): they bind only by operator "
                           "command", e)

@@ -1,41 +1,19 @@
-"""The site's lanes in ground coordinates, for OBUs that report x/y rather than road positions.
-
-The ground frame of a site is the frame of its SUMO network (sim/network.py: x along the
-mainline, 0 at the gore), the frame the site file's camera pose is given in; the lane centre
-lines come from that network as netconvert builds it, so the map and the twin agree to the
-centimetre. A roadside unit on a real site would load its surveyed lane map instead; the binding
-only needs a LaneMap.
+"""The site's lane map for OBUs that report x/y rather than road positions: the road map the
+camera pipeline uses (services/perception/roadmap.py, the site's SUMO network as netconvert
+builds it, in the network's ground frame), with the binder's wider reach off a lane's centre
+line (an OBU's GNSS position is noisier than a camera's contact point). A roadside unit on a
+real site would load its surveyed lanes into a RoadMap instead; the binding only needs one.
 """
 
 from __future__ import annotations
 
-import tempfile
-from pathlib import Path
-
 from rampguide.config import Site
-from services.rsu_gateway.binding import LaneMap
+from services.guidance.core import Geometry
+from services.perception.roadmap import RoadMap
+from services.rsu_gateway.binding import LANE_MAX_OFFSET_M
 
 
-def lane_edges(site: Site) -> dict[str, list[tuple[str, int, float]]]:
-    """What each lane of the site's network is in road coordinates (as sim/arm.py's snapshot
-    has it): edge id -> per lane index (part, mainline lane, distance where the edge starts)."""
-    from sim.network import EDGE_MAIN_DOWN, EDGE_MAIN_UP, EDGE_MERGE, EDGE_R1, EDGE_R2
-
-    n = site.mainline_lanes
-    up, r3 = site.upstream_length_m, site.r3_length_m
-    return {
-        EDGE_MAIN_UP: [("mainline", i, 0.0) for i in range(n)],
-        EDGE_MERGE: [("r3", 0, 0.0)] + [("mainline", i, up) for i in range(n)],
-        EDGE_MAIN_DOWN: [("mainline", i, up + r3) for i in range(n)],
-        EDGE_R1: [("r1", 0, 0.0)],
-        EDGE_R2: [("r2", 0, 0.0)],
-    }
-
-
-def site_lane_map(site: Site, max_offset_m: float = 3.5) -> LaneMap:
+def site_lane_map(site: Site, geo: Geometry, max_offset_m: float = LANE_MAX_OFFSET_M
+                  ) -> RoadMap:
     """Build the site's network (netconvert, about a second) and read its lane centre lines."""
-    from sim.network import build_network
-
-    with tempfile.TemporaryDirectory(prefix="rampguide-lanes-") as tmp:
-        net = build_network(site, Path(tmp) / "site.net.xml")
-        return LaneMap.from_sumo_net(net, lane_edges(site), max_offset_m)
+    return RoadMap.from_site(site, geo, max_offset_m=max_offset_m)
