@@ -225,6 +225,10 @@ PARAM_KEYS: tuple[Key, ...] = (
     Key("sim.perception.noise_corr_s", float,
         "guided arm: correlation time of the position noise from frame to frame, s (AR(1); "
         "0: independent per sample)", 0, 10),
+    Key("sim.perception.apply_to", str,
+        "guided arm: which vehicles guidance sees through the camera noise and the denoiser "
+        "('all'; 'ramp' or 'mainline': the others as they are, to find where the loss arises)",
+        choices=("all", "ramp", "mainline")),
     Key("sim.perception.q", float,
         "guided arm, mode 'stream': white-jerk spectral density of the smoother, m^2/s^5",
         0.001, 100),

@@ -13,6 +13,8 @@ within a step in its default Euler update), so a 25 Hz camera gives the denoiser
 samples per 0.5-s step it would give the live service. ``sim.perception.noise_corr_s`` > 0
 makes the Gaussian part AR(1) from frame to frame with that correlation time (a box that sits
 off the car for a few frames, camera shake), which independent samples would understate.
+``sim.perception.apply_to`` 'ramp' or 'mainline' puts only those vehicles through the model
+(the others are seen as they are), to find where a loss of saving arises.
 
 Estimate at the current time, mode ``sim.perception.denoise``:
   none        the raw noisy position; speed by differencing the last two noisy samples and
@@ -83,6 +85,7 @@ class Perception:
         self.active = self.pos_noise_m > 0 or self.outlier_rate > 0
         self.rng = np.random.default_rng(seed)
         self.q = float(p["sim.perception.q"])
+        self.apply_to = p["sim.perception.apply_to"]
         self.rate_hz = float(p["sim.perception.rate_hz"])
         self.corr_s = float(p["sim.perception.noise_corr_s"])
         self.history: dict[str, deque[tuple[float, float]]] = {}
@@ -136,6 +139,11 @@ class Perception:
         seen: set[str] = set()
         out: list[VehicleState] = []
         for v in snapshot:
+            if self.apply_to != "all" and (v.part is Part.MAINLINE) != (self.apply_to
+                                                                         == "mainline"):
+                if estimate:
+                    out.append(v)  # this kind of vehicle is seen as it is
+                continue
             seen.add(v.vehicle_id)
             hist = self.history.setdefault(v.vehicle_id, deque())
             sm = None

@@ -149,6 +149,18 @@ PRESETS: dict[str, Sweep] = {
         fixed={"sim.mainline_vph": 2000.0, "sim.perception.denoise": "stream"},
         paper={},
     ),
+    "noise-where": Sweep(
+        name="noise-where", title="Where perception noise costs guidance its saving: only the "
+                                  "ramp vehicles or only the mainline vehicles seen through the "
+                                  "camera noise model and the live denoiser",
+        axis_key="sim.ramp_vph", axis_label="ramp demand (veh/h)",
+        values=(300,),
+        series=(Series("ramp vehicles only", {"sim.perception.apply_to": "ramp"}),
+                Series("mainline vehicles only", {"sim.perception.apply_to": "mainline"})),
+        fixed={"sim.mainline_vph": 2000.0, "sim.perception.denoise": "stream",
+               "sim.perception.pos_noise_m": 0.5, "sim.perception.outlier_rate": 0.02},
+        paper={},
+    ),
     "noise": Sweep(
         name="noise", title="Guidance through the live denoiser by camera noise level, ramp "
                             "300 veh/h (2 % outliers of 2-4 m on top)",

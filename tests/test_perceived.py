@@ -186,3 +186,17 @@ def test_correlated_noise_keeps_its_spread_and_correlates_frame_to_frame():
     assert abs(float(np.std(e)) - 0.5) < 0.12
     lag1 = float(np.corrcoef(e[:-1], e[1:])[0, 1])
     assert lag1 == pytest.approx(math.exp(-0.04 / 0.5), abs=0.05)
+
+
+def test_apply_to_ramp_leaves_mainline_vehicles_as_they_are():
+    cfg = config.load(overrides=["sim.perception.pos_noise_m=0.5", "sim.perception.denoise=none",
+                                 "sim.perception.apply_to=ramp"])
+    p = Perception(cfg, seed=1)
+    main = VehicleState("m1", Part.MAINLINE, 812.5, 27.1, -0.2, 0, False, 5.0)
+    ramp = VehicleState("r1", Part.R2, 40.0, 12.3, 0.4, 0, True, 4.5)
+    for k in range(1, 6):
+        out = p.observe([main, ramp], k * STEP_S)
+        assert out[0] is main  # untouched
+        assert out[1].vehicle_id == "r1" and out[1].distance_m != ramp.distance_m
+    assert set(p.history) == {"r1"}
+    assert p.observe([main, ramp], 3.5, estimate=False) == []
