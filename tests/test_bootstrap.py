@@ -16,6 +16,7 @@ VIDEO = Path(__file__).resolve().parents[2] / "shared" / "data" / "video"
 OVERLAY = (0, 0, 130, 25)  # the CCTV clip's camera text, top left
 
 
+@pytest.mark.shared_data
 def test_real_cctv_clip_gives_vehicle_like_tracks_and_nothing_in_the_overlay(tmp_path):
     src = open_source(str(VIDEO / "highway_cctv_320x240_25fps.avi"))
     images = {}

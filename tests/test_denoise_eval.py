@@ -14,6 +14,7 @@ import pytest
 from services.denoise import evaluate as ev
 
 
+@pytest.mark.shared_data
 def test_quick_run_writes_outputs(tmp_path, capsys):
     assert ev.main(["--quick", "--out", str(tmp_path)]) == 0
     table = (tmp_path / "table.md").read_text()
@@ -59,6 +60,7 @@ def test_synthetic_noise_model():
     assert np.corrcoef(err_a[ia], err_b[ib])[0, 1] > 0.05
 
 
+@pytest.mark.shared_data
 def test_drone_csv_read():
     tracks = ev.load_drone()
     assert len(tracks) > 10
@@ -68,6 +70,7 @@ def test_drone_csv_read():
         assert len(tr.speed) == len(tr.t)
 
 
+@pytest.mark.shared_data
 def test_pixel_boxes_frame_segmentation(tmp_path):
     # the first 17 rows of the real file are one frame, vehicle 4753 opens the second
     ids = [ln.split(",")[0] for ln in ev.HIGHSIM_CSV.read_text().splitlines()[1:41]]
@@ -86,6 +89,7 @@ def test_pixel_boxes_frame_segmentation(tmp_path):
     np.testing.assert_allclose(by_name["highsim-1"].t, [0, 1 / 30, 2 / 30])
 
 
+@pytest.mark.shared_data
 def test_real_pixel_boxes_loaded():
     tracks, info = ev.load_highsim()
     assert info["n_rows"] == 22256
@@ -93,6 +97,7 @@ def test_real_pixel_boxes_loaded():
     assert tracks and all(tr.z[-1] > 0 for tr in tracks)
 
 
+@pytest.mark.shared_data
 @pytest.mark.parametrize("flag", ["--drone-csv", "--highsim-csv"])
 def test_missing_file_clear_error(tmp_path, capsys, flag):
     missing = tmp_path / "nope.csv"

@@ -23,6 +23,7 @@ def _frame(k: int) -> np.ndarray:
     return img
 
 
+@pytest.mark.shared_data
 def test_real_cctv_clip_reads_whole_with_file_timestamps():
     src = VideoSource(str(VIDEO / "highway_cctv_320x240_25fps.avi"), start_ns=10**9)
     frames = list(src)

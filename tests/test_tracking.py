@@ -13,6 +13,7 @@ from services.perception.mot import MotFileError, evaluate, read_mot
 REF = Path(__file__).resolve().parents[2] / "shared" / "data" / "mot-reference" / "TUD-Campus"
 
 
+@pytest.mark.shared_data
 def test_metrics_wrapper_gives_the_known_answer_on_tud_campus():
     # ../shared/data/README.md: MOTA 0.5265, IDF1 0.5577, 7 ID switches, HOTA 0.3914
     # (DetA 0.418, AssA 0.369), by motmetrics 1.4.0 and trackeval 1.3.0
