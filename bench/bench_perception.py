@@ -95,23 +95,14 @@ def time_variant(make: Callable[[], object], frames: list[np.ndarray], repeats: 
 def render(seed: int, n: int) -> list[np.ndarray]:
     from rampguide import config
     from services.perception.camera import CameraSetup
-    from sim.render import Renderer, RoadScene, TwinFeed
-    from sim.runner import open_arm
+    from sim.render import twin_frames
 
     cfg = config.load()
     setup = CameraSetup.from_site_values(cfg.site_values)
-    renderer = Renderer(setup.camera, RoadScene.from_site(cfg.site), seed=seed,
-                        frame_rate_hz=setup.frame_rate_hz)
-    out = []
-    with open_arm(cfg, seed) as sim:
-        feed = TwinFeed(sim)
-        for i in range(n):
-            # A frame every 0.5 s over the run: the traffic changes from frame to frame.
-            t = 100.0 + 0.5 * i
-            if not feed.advance_to(t):
-                break
-            out.append(renderer.render(feed.states_at(t), t).image)
-    return out
+    # A frame every 0.5 s over the run: the traffic changes from frame to frame.
+    return [f.image for f in twin_frames(cfg, seed, setup.camera,
+                                         (100.0 + 0.5 * i for i in range(n)),
+                                         frame_rate_hz=setup.frame_rate_hz)]
 
 
 def main(argv: list[str] | None = None) -> int:

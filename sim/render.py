@@ -1323,6 +1323,24 @@ class TwinFeed:
         return out
 
 
+def twin_frames(cfg: Any, seed: int, camera: PinholeCamera, times_s: Iterable[float], *,
+                effects: Effects | None = None, frame_rate_hz: float = 25.0) -> list[Frame]:
+    """Frames (ground truth included) of the site's twin run with seed, seen through camera at
+    each of times_s (increasing); stops early if the run ends first."""
+    from sim.runner import open_arm
+
+    renderer = Renderer(camera, RoadScene.from_site(cfg.site), effects=effects, seed=seed,
+                        frame_rate_hz=frame_rate_hz)
+    out = []
+    with open_arm(cfg, seed) as sim:
+        feed = TwinFeed(sim)
+        for t in times_s:
+            if not feed.advance_to(t):
+                break
+            out.append(renderer.render(feed.states_at(t), t))
+    return out
+
+
 @dataclasses.dataclass(frozen=True)
 class _Sample:
     state: RenderVehicle   # SUMO's footprint centre and angle at a step

@@ -95,20 +95,10 @@ def heldout_effects() -> Any:
 def render_sequence(cfg: Any, seed: int, camera: Any, effects: Any, frames: int,
                     start_s: float = 110.0, frame_rate_hz: float = 25.0) -> list[Any]:
     """sim.render.Frame objects of one sequence (ground truth included)."""
-    from sim.render import Renderer, RoadScene, TwinFeed
-    from sim.runner import open_arm
+    from sim.render import twin_frames
 
-    renderer = Renderer(camera, RoadScene.from_site(cfg.site), effects=effects, seed=seed,
-                        frame_rate_hz=frame_rate_hz)
-    out = []
-    with open_arm(cfg, seed) as sim:
-        feed = TwinFeed(sim)
-        for i in range(frames):
-            t = start_s + i / frame_rate_hz
-            if not feed.advance_to(t):
-                break
-            out.append(renderer.render(feed.states_at(t), t))
-    return out
+    return twin_frames(cfg, seed, camera, (start_s + i / frame_rate_hz for i in range(frames)),
+                       effects=effects, frame_rate_hz=frame_rate_hz)
 
 
 def _required(t: Any) -> bool:
