@@ -232,6 +232,9 @@ PARAM_KEYS: tuple[Key, ...] = (
     Key("sim.perception.q", float,
         "guided arm, mode 'stream': white-jerk spectral density of the smoother, m^2/s^5",
         0.001, 100),
+    Key("sim.perception.q_mainline", float,
+        "guided arm, mode 'stream': the smoother's white-jerk density for mainline vehicles, "
+        "m^2/s^5 (0: the same as sim.perception.q)", 0, 100),
     Key("denoise.meas_std_m", float, "one camera's position error along the road, m", 0.01, 10),
     Key("denoise.q", float,
         "white-jerk spectral density of each vehicle's smoother, m^2/s^5 (how fast drivers "

@@ -85,6 +85,7 @@ class Perception:
         self.active = self.pos_noise_m > 0 or self.outlier_rate > 0
         self.rng = np.random.default_rng(seed)
         self.q = float(p["sim.perception.q"])
+        self.q_mainline = float(p["sim.perception.q_mainline"]) or self.q
         self.apply_to = p["sim.perception.apply_to"]
         self.rate_hz = float(p["sim.perception.rate_hz"])
         self.corr_s = float(p["sim.perception.noise_corr_s"])
@@ -151,7 +152,8 @@ class Perception:
                 sm = self.smoothers.get(v.vehicle_id)
                 if sm is None:
                     sm = self.smoothers[v.vehicle_id] = StreamSmoother(
-                        q=self.q, meas_std_m=max(self.pos_noise_m, 0.05))
+                        q=self.q_mainline if v.part is Part.MAINLINE else self.q,
+                        meas_std_m=max(self.pos_noise_m, 0.05))
             for tk, station in self._sample_times(v.vehicle_id, t_s, self.geo.station(v)):
                 z = self._noisy(station, v.vehicle_id, tk)
                 hist.append((tk, z))

@@ -200,3 +200,16 @@ def test_apply_to_ramp_leaves_mainline_vehicles_as_they_are():
         assert out[1].vehicle_id == "r1" and out[1].distance_m != ramp.distance_m
     assert set(p.history) == {"r1"}
     assert p.observe([main, ramp], 3.5, estimate=False) == []
+
+
+def test_mainline_vehicles_get_their_own_process_noise_when_asked():
+    cfg = config.load(overrides=["sim.perception.pos_noise_m=0.5", "sim.perception.denoise=stream",
+                                 "sim.perception.q=0.5", "sim.perception.q_mainline=0.05"])
+    p = Perception(cfg, seed=1)
+    p.observe([VehicleState("m1", Part.MAINLINE, 812.5, 27.1, 0.0, 0, False, 5.0),
+               VehicleState("r1", Part.R2, 40.0, 12.3, 0.0, 0, True, 4.5)], 0.5)
+    assert p.smoothers["m1"].q == pytest.approx(0.05)
+    assert p.smoothers["r1"].q == pytest.approx(0.5)
+    same = Perception(_cfg(noise=0.5, mode="stream"), seed=1)  # default 0: the same q
+    same.observe([VehicleState("m1", Part.MAINLINE, 812.5, 27.1, 0.0, 0, False, 5.0)], 0.5)
+    assert same.smoothers["m1"].q == pytest.approx(cfg.params["sim.perception.q"])
