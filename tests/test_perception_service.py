@@ -166,3 +166,36 @@ def test_real_cctv_clip_gives_crossing_tracks_and_a_contact_sheet(tmp_path):
     assert r["tracks_crossing"] >= 3
     assert r["pseudo_label_tracks"] >= 3
     assert (tmp_path / "s.png").stat().st_size > 10_000
+
+
+@pytest.mark.shared_data
+def test_frames_of_another_size_than_the_calibration_give_detections_but_no_tracks():
+    clip = VIDEO / "highway_cctv_320x240_25fps.avi"  # 320x240; the site camera is 640x360
+    hub = free_port()
+    site = config.load().site.name
+    bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "test", "perception",
+                          site, heartbeat_period_s=None)
+    got: list[object] = []
+    lock = threading.Lock()
+
+    def on(msg, _key):
+        with lock:
+            got.append(msg)
+
+    bus.subscribe("cam.tracks", on)
+    bus.subscribe("cam.detections", on)
+    try:
+        proc = service("services.perception.main", hub, "--source", str(clip), "--fps", "25",
+                       "--max-frames", "40")
+        with processes(proc):
+            proc.wait(timeout=90)
+            assert proc.returncode == 0, output(proc)
+        log = output(proc)
+    finally:
+        bus.close()
+    with lock:
+        dets = [x for x in got if isinstance(x, m.Detections)]
+        tracks = [x for x in got if isinstance(x, m.CameraTracks)]
+    assert len(dets) >= 30 and not tracks, log
+    assert "320x240 but camera cam1 is calibrated at 640x360" in log
+    assert "size_mismatch 40" in log

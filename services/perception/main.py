@@ -80,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
 
     bus = service.open_bus(args, SERVICE, cfg)
     cam = setup.camera_id
+    calibrated_wh = (setup.camera.width_px, setup.camera.height_px)
+    size_mismatch = 0
     wall0 = time.monotonic()
     t0_ns = None
     try:
@@ -106,14 +108,26 @@ def main(argv: list[str] | None = None) -> int:
                             err)
                 continue
             bus.publish("cam.detections", res.detections, camera=cam)
-            bus.publish("cam.tracks", res.tracks, camera=cam)
+            if (w, h) != calibrated_wh:
+                # the homography is in the calibrated image's pixels: road positions from
+                # another size are wrong, so no tracks go to guidance
+                size_mismatch += 1
+                if size_mismatch == 1:
+                    log.error("perception %s: frames from %s are %dx%d but camera %s is "
+                              "calibrated at %dx%d: detections are published, tracks are not; "
+                              "calibrate this camera (rampguide calibrate-camera) in a site "
+                              "file of its own (--site)", args.instance, args.source, w, h, cam,
+                              *calibrated_wh)
+            else:
+                bus.publish("cam.tracks", res.tracks, camera=cam)
             if args.max_frames is not None and pipe.counters.frames >= args.max_frames:
                 break
     finally:
         src.close()
         bus.close()
-        log.info("perception %s stopped: %s; source %s", args.instance,
-                 dataclasses.asdict(pipe.counters), dataclasses.asdict(src.counters))
+        log.info("perception %s stopped: %s, size_mismatch %d; source %s", args.instance,
+                 dataclasses.asdict(pipe.counters), size_mismatch,
+                 dataclasses.asdict(src.counters))
     return 0
 
 
