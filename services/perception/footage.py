@@ -115,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     try:
-        detector = Detector(args.weights)
+        # the detector runs where the perception service runs it: at the tracker's low score
+        detector = Detector(args.weights, score_threshold=TrackerParams().low_score)
     except (OSError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
