@@ -63,7 +63,7 @@ from services.guidance.core import Geometry, Part, VehicleState
 from services.rsu_gateway.binding import BindingConfig, ObuReport
 from services.rsu_gateway.protocol import ObuStatus
 from sim.arm import ArmSim
-from sim.runner import ArmResult, _Prepared, open_arm, run_arm, summarise_arm
+from sim.runner import ArmResult, PreparedRun, open_arm, run_arm, summarise_arm
 
 __all__ = ["CAMERA_RATE_HZ", "CameraArmResult", "main", "run_camera_arm"]
 
@@ -243,7 +243,7 @@ class _Accuracy:
 
 
 def run_camera_arm(cfg: Config, seed: int, *, camera_rate_hz: float = CAMERA_RATE_HZ,
-                   prepared: _Prepared | None = None, weights: str | None = None,
+                   prepared: PreparedRun | None = None, weights: str | None = None,
                    effects: Any = None,
                    trace: dict[str, list[tuple[Any, ...]]] | None = None) -> CameraArmResult:
     """One camera-fed guided arm of one seed (see the module doc). `trace` as in
@@ -385,7 +385,7 @@ VIEW_M = (-90.0, 180.0)  # stations where the camera's recall is at least 0.5 (m
 
 def run_truth_view_arm(cfg: Config, seed: int, *, view_m: tuple[float, float] = VIEW_M,
                        advise_from_m: float | None = None,
-                       prepared: _Prepared | None = None) -> ArmResult:
+                       prepared: PreparedRun | None = None) -> ArmResult:
     """A ground-truth guided arm that sees only what the camera covers: vehicles at stations
     within view_m, and (advise_from_m) equipped ramp vehicles advisable only from that station
     on, as when binding takes a while after the camera first sees a car. Cheap (no frames): it
@@ -423,7 +423,7 @@ def decompose(cfg: Config, seeds: Sequence[int], advise_from_m: float,
     rows = []
     for seed in seeds:
         with tempfile.TemporaryDirectory(prefix="rampguide-camarm-") as tmp:
-            prep = _Prepared(cfg, seed, Path(tmp))
+            prep = PreparedRun(cfg, seed, Path(tmp))
             base = run_arm(cfg, seed, False, prepared=prep).as_dict()
             arms = {"truth": run_arm(cfg, seed, True, prepared=prep),
                     "view": run_truth_view_arm(cfg, seed, view_m=view_m, prepared=prep),
@@ -489,7 +489,7 @@ def run_seed(cfg: Config, seed: int, camera_rate_hz: float,
              weights: str | None = None) -> dict[str, Any]:
     """Baseline, ground-truth guided and camera-fed guided arm of one seed, same demand."""
     with tempfile.TemporaryDirectory(prefix="rampguide-camarm-") as tmp:
-        prep = _Prepared(cfg, seed, Path(tmp))
+        prep = PreparedRun(cfg, seed, Path(tmp))
         t0 = time.perf_counter()
         base = run_arm(cfg, seed, False, prepared=prep)
         truth = run_arm(cfg, seed, True, prepared=prep)

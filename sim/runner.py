@@ -110,7 +110,7 @@ class ArmResult:
         return dataclasses.asdict(self)
 
 
-class _Prepared:
+class PreparedRun:
     """Network and route files for one (config, seed), shared by both arms."""
 
     def __init__(self, cfg: Config, seed: int, folder: Path) -> None:
@@ -119,7 +119,7 @@ class _Prepared:
         self.routes = write_routes(self.trips, cfg.params, folder / f"seed{seed}.rou.xml")
 
 
-def sumo_command(cfg: Config, prep: _Prepared, seed: int) -> list[str]:
+def sumo_command(cfg: Config, prep: PreparedRun, seed: int) -> list[str]:
     """The SUMO command line of one arm (shared with the digital twin)."""
     p = cfg.params
     t_max = p["sim.warmup_s"] + p["sim.window_s"] + p["sim.drain_max_s"]
@@ -132,7 +132,7 @@ def sumo_command(cfg: Config, prep: _Prepared, seed: int) -> list[str]:
 
 
 @contextmanager
-def open_arm(cfg: Config, seed: int, *, prepared: _Prepared | None = None,
+def open_arm(cfg: Config, seed: int, *, prepared: PreparedRun | None = None,
              backend: str = "libsumo", workdir: Path | None = None,
              trace: dict[str, list[tuple[Any, ...]]] | None = None) -> Iterator[ArmSim]:
     """A running SUMO arm of one seed (network, demand, SUMO started; closed on exit): what the
@@ -148,7 +148,7 @@ def open_arm(cfg: Config, seed: int, *, prepared: _Prepared | None = None,
     with tempfile.TemporaryDirectory(prefix="rampguide-sim-") as tmp:
         folder = Path(workdir) if workdir else Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
-        prep = prepared or _Prepared(cfg, seed, folder)
+        prep = prepared or PreparedRun(cfg, seed, folder)
         traci.start(sumo_command(cfg, prep, seed))
         try:
             yield ArmSim(traci, tc, cfg, prep.trips, VehicleRecord, trace)
@@ -161,7 +161,7 @@ def summarise_arm(sim: ArmSim, cfg: Config, seed: int, guided: bool) -> ArmResul
                       sim.queue_samples, sim.advice_count, sim.t, sim.vehicle_steps, sim.geo)
 
 
-def run_arm(cfg: Config, seed: int, guided: bool, *, prepared: _Prepared | None = None,
+def run_arm(cfg: Config, seed: int, guided: bool, *, prepared: PreparedRun | None = None,
             backend: str = "libsumo", workdir: Path | None = None,
             trace: dict[str, list[tuple[Any, ...]]] | None = None) -> ArmResult:
     """Run one arm. `trace`, when given, collects (time, road, position on it, speed, lane) of
@@ -272,7 +272,7 @@ def _summarise(cfg: Config, seed: int, guided: bool, records: dict[str, VehicleR
 def run_pair(cfg: Config, seed: int, backend: str = "libsumo") -> tuple[ArmResult, ArmResult]:
     """Baseline and guided arm of one seed on the same network and demand."""
     with tempfile.TemporaryDirectory(prefix="rampguide-pair-") as tmp:
-        prep = _Prepared(cfg, seed, Path(tmp))
+        prep = PreparedRun(cfg, seed, Path(tmp))
         base = run_arm(cfg, seed, False, prepared=prep, backend=backend)
         guided = run_arm(cfg, seed, True, prepared=prep, backend=backend)
     return base, guided

@@ -8,7 +8,7 @@ import pytest
 from rampguide import config
 from sim.camera_arm import CameraArmResult, run_camera_arm
 from sim.compare import fuel_saving
-from sim.runner import ArmResult, _Prepared, run_arm
+from sim.runner import ArmResult, PreparedRun, run_arm
 
 pytestmark = [pytest.mark.sumo, pytest.mark.slow]
 
@@ -24,7 +24,7 @@ POS_P90_TOL_M = 5.0      # measured about 3 m near the camera
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     cfg = config.load(overrides=SHORT)
-    prep = _Prepared(cfg, SEED, tmp_path_factory.mktemp("camera-arm"))
+    prep = PreparedRun(cfg, SEED, tmp_path_factory.mktemp("camera-arm"))
     trace_base: dict = {}
     trace_cam: dict = {}
     base = run_arm(cfg, SEED, False, prepared=prep, trace=trace_base)
