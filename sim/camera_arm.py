@@ -438,16 +438,8 @@ def decompose(cfg: Config, seeds: Sequence[int], advise_from_m: float,
             row[f"ramp_saving_{name}"] = _saving(base, d, "fuel_g_ramp")
         rows.append(row)
     out: dict[str, Any] = {"view_m": list(view_m), "advise_from_m": advise_from_m,
-                           "rows": rows}
+                           "rows": rows, **_savings(rows, ("truth", "view", "view_late"))}
     for name in ("truth", "view", "view_late"):
-        xs = [r[f"saving_{name}"] for r in rows]
-        b = sum(r["baseline"]["fuel_g"] for r in rows)
-        br = sum(r["baseline"]["fuel_g_ramp"] for r in rows)
-        out[f"saving_{name}_median"] = float(statistics.median(xs))
-        out[f"saving_{name}_pooled"] = 1.0 - sum(r[name]["fuel_g"] for r in rows) / b
-        out[f"ramp_saving_{name}_median"] = float(statistics.median(
-            [r[f"ramp_saving_{name}"] for r in rows]))
-        out[f"ramp_saving_{name}_pooled"] = 1.0 - sum(r[name]["fuel_g_ramp"] for r in rows) / br
         out[f"collisions_{name}"] = int(sum(r[name]["collisions"] for r in rows))
         out[f"hard_brakes_{name}"] = int(sum(r[name]["hard_brakes"] for r in rows))
     out["hard_brakes_baseline"] = int(sum(r["baseline"]["hard_brakes"] for r in rows))
@@ -505,21 +497,31 @@ def run_seed(cfg: Config, seed: int, camera_rate_hz: float,
             "wall_s_ground_truth_arms": t1 - t0, "wall_s_camera_arm": t2 - t1}
 
 
-def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    def med(key: str) -> float:
-        xs = [r[key] for r in rows if r[key] == r[key]]
-        return float(statistics.median(xs)) if xs else math.nan
+def _median_of(rows: Sequence[Mapping[str, Any]], key: str) -> float:
+    """Median of rows[key] over the rows, NaN left out."""
+    xs = [r[key] for r in rows if r[key] == r[key]]
+    return float(statistics.median(xs)) if xs else math.nan
 
-    def pooled(arm: str, key: str = "fuel_g") -> float:
+
+def _savings(rows: Sequence[Mapping[str, Any]], arms: Sequence[str]) -> dict[str, float]:
+    """Per arm: the fleet's and the ramp vehicles' fuel saving against the baseline, median
+    over the rows' seeds (NaN left out) and pooled (total fuel over all seeds)."""
+    def pooled(arm: str, key: str) -> float:
         b = sum(r["baseline"][key] for r in rows)
         return 1.0 - sum(r[arm][key] for r in rows) / b if b > 0 else math.nan
 
-    out: dict[str, Any] = {"seeds": [r["seed"] for r in rows]}
-    for arm in ("truth", "camera"):
-        out[f"saving_{arm}_median"] = med(f"saving_{arm}")
-        out[f"saving_{arm}_pooled"] = pooled(arm)
-        out[f"ramp_saving_{arm}_median"] = med(f"ramp_saving_{arm}")
+    out: dict[str, float] = {}
+    for arm in arms:
+        out[f"saving_{arm}_median"] = _median_of(rows, f"saving_{arm}")
+        out[f"saving_{arm}_pooled"] = pooled(arm, "fuel_g")
+        out[f"ramp_saving_{arm}_median"] = _median_of(rows, f"ramp_saving_{arm}")
         out[f"ramp_saving_{arm}_pooled"] = pooled(arm, "fuel_g_ramp")
+    return out
+
+
+def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {"seeds": [r["seed"] for r in rows], **_savings(rows, ("truth",
+                                                                                "camera"))}
     for arm in ("baseline", "truth", "camera"):
         for key in ("collisions", "hard_brakes", "teleports", "unfinished", "advised_vehicles",
                     "advice_count", "set_ramp"):
@@ -543,7 +545,7 @@ def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         recall.append({"from_m": b["from_m"], "to_m": b["to_m"], "true": n,
                        "recall": seen / n if n else math.nan})
     out["camera_recall_by_station"] = recall
-    out["wall_s_camera_arm_median"] = med("wall_s_camera_arm")
+    out["wall_s_camera_arm_median"] = _median_of(rows, "wall_s_camera_arm")
     return out
 
 

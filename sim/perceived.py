@@ -93,7 +93,6 @@ class Perception:
         self.smoothers: dict[str, StreamSmoother] = {}
         self.last_truth: dict[str, tuple[float, float]] = {}  # vehicle -> (t, true station)
         self.noise: dict[str, tuple[float, float]] = {}  # vehicle -> (t, Gaussian part) AR(1)
-        self.samples = 0
 
     def _gauss(self, vehicle_id: str, t_s: float) -> float:
         e = float(self.rng.normal(0.0, self.pos_noise_m))
@@ -157,7 +156,6 @@ class Perception:
             for tk, station in self._sample_times(v.vehicle_id, t_s, self.geo.station(v)):
                 z = self._noisy(station, v.vehicle_id, tk)
                 hist.append((tk, z))
-                self.samples += 1
                 if sm is not None:
                     sm.update(tk, z)
             while hist and hist[0][0] < t_s - HISTORY_S:

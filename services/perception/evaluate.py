@@ -167,15 +167,6 @@ def score_sequence(frames: list[Any], dets: list[Detections], variant: dict, pip
     return m
 
 
-def _filter(dets: list[Detections], threshold: float) -> list[Detections]:
-    """The detections scoring at least threshold (the same as running the detector there)."""
-    out = []
-    for d in dets:
-        k = d.scores >= threshold
-        out.append(Detections(d.boxes[k], d.scores[k], d.classes[k], d.embeddings[k]))
-    return out
-
-
 # The tuning grid: detector threshold and the default tracker's score split and cost gate.
 TUNE_GRID = {
     "score_threshold": (0.1, 0.2, 0.3, 0.4),
@@ -224,7 +215,7 @@ def tune(weights: str | None, frames: int, log=print) -> dict[str, Any]:
                 v = dict(mode=mode, position_point="contact", low_score=thr)
                 if high is not None:
                     v.update(high_score=high, max_cost=cost)
-                hota = float(np.mean([score_sequence(seq, _filter(d, thr), v, bits, 0.0)["HOTA"]
+                hota = float(np.mean([score_sequence(seq, d, v, bits, 0.0)["HOTA"]
                                       for seq, d, bits in seqs]))
                 scores.append({"mode": mode, "score_threshold": thr, "high_score": high,
                                "max_cost": cost, "HOTA": hota})
@@ -253,7 +244,8 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
     base = CameraSetup.from_site_values(cfg.site_values).camera
     variants = variant_settings(paper_threshold, default_params)
     thresholds = {name: TrackerParams(**v).low_score for name, v in variants.items()}
-    # the detector runs once at the lowest threshold; each variant keeps what it would see
+    # the detector runs once at the lowest threshold; each variant's tracker drops what scores
+    # below its own low_score
     detector = Detector(weights, score_threshold=min(thresholds.values()))
     geo = geometry(cfg)
     roadmap = RoadMap.from_site(cfg.site, geo)
@@ -276,7 +268,7 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
     bits0 = (np.linalg.inv(cam0.homography()), roadmap, np.array([cam0.x_m, cam0.y_m]))
     offsets = {}
     for name, v in variants.items():
-        e = score_sequence(cal, _filter(cal_dets, thresholds[name]), v, bits0, 0.0)["pos_err_m"]
+        e = score_sequence(cal, cal_dets, v, bits0, 0.0)["pos_err_m"]
         offsets[name] = -float(np.median(e)) if e else 0.0
     log(f"point offsets measured on seed {CALIBRATION_SEED}: "
         + ", ".join(f"{k} {v:+.2f} m" for k, v in offsets.items()))
@@ -289,8 +281,7 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
         det_cpu += cpu
         bits = (np.linalg.inv(cam.homography()), roadmap, np.array([cam.x_m, cam.y_m]))
         for name, v in variants.items():
-            per_variant[name].append(score_sequence(seq, _filter(dets, thresholds[name]), v,
-                                                    bits, offsets[name]))
+            per_variant[name].append(score_sequence(seq, dets, v, bits, offsets[name]))
         log(f"sequence seed {seed}: {len(seq)} frames, "
             + ", ".join(f"{n} HOTA {r[-1]['HOTA']:.3f}" for n, r in per_variant.items()))
     summary = {}

@@ -19,20 +19,20 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from services.perception.bootstrap import BootstrapParams, pseudo_label
 from services.perception.contact_sheet import contact_sheet
 from services.perception.core import Detections, Tracker, TrackerParams
 from services.perception.sources import open_source
+from services.perception.train import SITE_WIDTH_PX, upscale_frame
 
 VIDEO = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "video"
 CLIPS = {
     "highway_cctv_320x240_25fps.avi": dict(mask=((0, 0, 130, 25),), fps=25.0),
     "highway_overpass_320x240.avi": dict(mask=(), fps=None),
 }
-TRAIN_WIDTH_PX = 640
+TRAIN_WIDTH_PX = SITE_WIDTH_PX  # the width the detector sees a real clip at
 MIN_CROSSING_FRAMES = 15  # a track this long is a vehicle seen crossing (0.6 s at 25 fps)
 
 
@@ -44,10 +44,8 @@ class _Scaled:
         self.width_px = width_px
 
     def detect(self, image: np.ndarray):
-        h, w = image.shape[:2]
-        s = self.width_px / w
-        big = cv2.resize(image, (self.width_px, int(round(h * s))), interpolation=cv2.INTER_LINEAR)
-        d = self.detector.detect(big)
+        s = self.width_px / image.shape[1]
+        d = self.detector.detect(upscale_frame(image, self.width_px))
         return Detections(np.asarray(d.boxes, dtype=float) / s, np.asarray(d.scores, float),
                           np.asarray(d.classes, int), np.asarray(d.embeddings, np.float32))
 
