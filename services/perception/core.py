@@ -50,6 +50,15 @@ class Detections:
     embeddings: np.ndarray
 
     @staticmethod
+    def of(result) -> Detections:
+        """The tracker's arrays from any detector result with boxes, scores, classes and
+        embeddings (services/perception/model.py's Detector gives one)."""
+        return Detections(np.asarray(result.boxes, dtype=float).reshape(-1, 4),
+                          np.asarray(result.scores, dtype=float).reshape(-1),
+                          np.asarray(result.classes, dtype=int).reshape(-1),
+                          np.asarray(result.embeddings, dtype=np.float32))
+
+    @staticmethod
     def empty(dim: int = 1) -> Detections:
         return Detections(np.zeros((0, 4)), np.zeros(0), np.zeros(0, dtype=int),
                           np.zeros((0, dim), dtype=np.float32))

@@ -201,9 +201,7 @@ def tune(weights: str | None, frames: int, log=print) -> dict[str, Any]:
         seq = render_sequence(cfg, seed, cam, jitter_effects(rng), frames)
         dets = [detector.detect(fr.image) for fr in seq]
         bits = (np.linalg.inv(cam.homography()), roadmap, np.array([cam.x_m, cam.y_m]))
-        seqs.append((seq, [Detections(d.boxes.astype(float), d.scores.astype(float),
-                                      d.classes.astype(int), d.embeddings) for d in dets],
-                     bits))
+        seqs.append((seq, [Detections.of(d) for d in dets], bits))
     scores: list[dict[str, Any]] = []
     for thr in TUNE_GRID["score_threshold"]:
         for mode, grid in (("paper", [(None, None)]),
@@ -257,8 +255,7 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
             c0 = time.process_time()
             d = detector.detect(fr.image)
             cpu.append(time.process_time() - c0)
-            dets.append(Detections(d.boxes.astype(float), d.scores.astype(float),
-                                   d.classes.astype(int), d.embeddings))
+            dets.append(Detections.of(d))
         return dets, cpu
 
     # the point offset, on a calibration sequence of its own

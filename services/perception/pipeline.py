@@ -67,11 +67,7 @@ class CameraPipeline:
         return self.class_names[c] if 0 <= c < len(self.class_names) else f"class{c}"
 
     def process(self, image: np.ndarray, t_ns: int, frame_index: int) -> PipelineResult:
-        det_raw = self.detector.detect(image)
-        det = Detections(np.asarray(det_raw.boxes, dtype=float).reshape(-1, 4),
-                         np.asarray(det_raw.scores, dtype=float).reshape(-1),
-                         np.asarray(det_raw.classes, dtype=int).reshape(-1),
-                         np.asarray(det_raw.embeddings, dtype=np.float32))
+        det = Detections.of(self.detector.detect(image))
         tracks = self.tracker.update(det, t_ns / 1e9)
         self.counters.frames += 1
         self.counters.detections += len(det)
