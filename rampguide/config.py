@@ -187,6 +187,10 @@ PARAM_KEYS: tuple[Key, ...] = (
     Key("guidance.gap.horizon_s", float,
         "mode gap: how far ahead candidate gaps are predicted, s", 1, 60),
     Key("guidance.gap.candidates", int, "mode gap: mainline gaps considered per vehicle", 1, 10),
+    Key("guidance.gap.sigma_k", float,
+        "mode gap: margin in standard deviations of the estimated gap length (a new gap must "
+        "fit with k of them to spare, a chosen one is kept until it is k of them short); 0: "
+        "the estimates are taken as exact", 0, 10),
     Key("sim.step_s", float, "SUMO step length, s", 0.05, 1),
     Key("sim.warmup_s", float, "simulated time before the measured window, s", 0, 3600),
     Key("sim.window_s", float,

@@ -165,12 +165,14 @@ class Perception:
             if sm is not None and len(hist) >= 3:
                 cur = sm.current()
                 x, speed, accel = cur.pos_m, cur.speed_mps, cur.accel_mps2
+                x_sd, v_sd = cur.pos_std_m, cur.speed_std_mps
             else:
-                x, speed, accel = self._estimate(hist, v)
+                x, speed, accel, x_sd, v_sd = self._estimate(hist, v)
             offset = _part_offset(self.geo, v.part)
             dist = max(0.0, min(x + offset, self.geo.part_length(v.part)))
             out.append(dataclasses.replace(v, distance_m=dist, speed_mps=max(speed, 0.0),
-                                           accel_mps2=accel))
+                                           accel_mps2=accel, pos_sd_m=x_sd,
+                                           speed_sd_mps=v_sd))
         for vid in [vid for vid in self.history if vid not in seen]:
             del self.history[vid]
             self.smoothers.pop(vid, None)
@@ -179,7 +181,8 @@ class Perception:
         return out
 
     def _estimate(self, hist: deque[tuple[float, float]],
-                  truth: VehicleState) -> tuple[float, float, float]:
+                  truth: VehicleState) -> tuple[float, float, float, float, float]:
+        """(position, speed, acceleration, position sd, speed sd) at the newest sample."""
         n = len(hist)
         if self.mode != "none" and n >= 3:
             t = np.fromiter((s[0] for s in hist), float, n)
@@ -187,8 +190,13 @@ class Perception:
             est = self._denoise(t, x)
             if est is not None:
                 return (float(est.pos_m[-1]), float(est.speed_mps[-1]),
-                        float(est.accel_mps2[-1]))
-        return self._raw(hist, truth)
+                        float(est.accel_mps2[-1]), float(est.pos_std_m[-1]),
+                        float(est.speed_std_mps[-1]))
+        x, speed, accel = self._raw(hist, truth)
+        # Raw samples: the camera's noise; a differenced speed has sqrt(2) of it per interval.
+        dt = hist[-1][0] - hist[-2][0] if n >= 2 else 0.0
+        return (x, speed, accel, self.pos_noise_m,
+                math.sqrt(2.0) * self.pos_noise_m / dt if dt > 0 else 0.0)
 
     def _denoise(self, t: np.ndarray, x: np.ndarray) -> Any:
         params: dict[str, Any] = {}

@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -266,7 +267,90 @@ def _write_outputs(sweep: Sweep, rows: list[dict[str, Any]],
                             writer.writeheader()
                         writer.writerow(row)
     plot_sweep(sweep, rows, out_dir / "fuel_saving.png")
-    (out_dir / "table.md").write_text(markdown_table(sweep, rows, seeds))
+    table = markdown_table(sweep, rows, seeds)
+    kept = kept_rows(sweep, done, range(first_seed, first_seed + seeds), values)
+    if kept:
+        table += "\n" + kept_table(kept)
+    (out_dir / "table.md").write_text(table)
+
+
+REFERENCE = "ground truth"
+
+
+def kept_rows(sweep: Sweep, done: dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]],
+              seeds: Sequence[int], values: Sequence[float]) -> list[dict[str, Any]]:
+    """Share of the reference series' saving ("ground truth": guidance seeing the simulation's
+    exact states) that each other series keeps, paired seed by seed: pooled over seeds (total
+    fuel) for the fleet and the ramp vehicles, and the mean per-seed saving with a 95 % interval
+    from the spread of the per-seed differences. Empty when the sweep has no reference series."""
+    labels = [s.label for s in sweep.series]
+    if REFERENCE not in labels or len(labels) < 2 or len(seeds) < 2:
+        return []
+    ref_series = sweep.series[labels.index(REFERENCE)]
+    out = []
+    for value in values:
+        ref = [done[(point_key(ref_series, sweep.axis_key, value), s)] for s in seeds]
+        for series in sweep.series:
+            if series.label == REFERENCE:
+                continue
+            got = [done[(point_key(series, sweep.axis_key, value), s)] for s in seeds]
+
+            def pooled(pairs: list[tuple[dict[str, Any], dict[str, Any]]], what: str) -> float:
+                base = sum(b[what] for b, _ in pairs)
+                return 1.0 - sum(g[what] for _, g in pairs) / base if base > 0 else math.nan
+
+            def per_seed(pairs: list[tuple[dict[str, Any], dict[str, Any]]]) -> list[float]:
+                return [1.0 - g["fuel_g"] / b["fuel_g"] if b["fuel_g"] > 0 else math.nan
+                        for b, g in pairs]
+
+            mine, theirs = per_seed(got), per_seed(ref)
+            diff = [a - b for a, b in zip(mine, theirs, strict=True)]
+            n = len(diff)
+            mean_d = sum(diff) / n
+            sd_d = math.sqrt(sum((d - mean_d) ** 2 for d in diff) / (n - 1))
+            half = 1.96 * sd_d / math.sqrt(n)
+            ref_mean = sum(theirs) / n
+
+            def share(x: float, of: float) -> float:
+                return x / of if of > 0 else math.nan
+
+            out.append({
+                "series": series.label, "value": value, "seeds": n,
+                "fleet_pooled": pooled(got, "fuel_g"), "ref_fleet_pooled": pooled(ref, "fuel_g"),
+                "ramp_pooled": pooled(got, "fuel_g_ramp"),
+                "ref_ramp_pooled": pooled(ref, "fuel_g_ramp"),
+                "mean_saving": ref_mean + mean_d, "ref_mean_saving": ref_mean,
+                "kept_fleet_pooled": share(pooled(got, "fuel_g"), pooled(ref, "fuel_g")),
+                "kept_ramp_pooled": share(pooled(got, "fuel_g_ramp"),
+                                          pooled(ref, "fuel_g_ramp")),
+                "kept_mean": share(ref_mean + mean_d, ref_mean),
+                "kept_mean_lo": share(ref_mean + mean_d - half, ref_mean),
+                "kept_mean_hi": share(ref_mean + mean_d + half, ref_mean),
+                "diff_sd": sd_d,
+                "collisions": sum(g["collisions"] for _, g in got),
+            })
+    return out
+
+
+def kept_table(rows: list[dict[str, Any]]) -> str:
+    out = [f"Share of the {REFERENCE} saving kept, paired seed by seed (pooled: total fuel over "
+           "the seeds; mean: the mean per-seed saving, with a 95 % interval from the spread of "
+           "the per-seed differences).", "",
+           "| series | value | seeds | fleet pooled (reference) | ramp pooled (reference) | "
+           "kept, pooled fleet / ramp | mean per-seed saving (reference) | kept, mean (95 % "
+           "interval) | SD of per-seed difference | collisions guided |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(
+            f"| {r['series']} | {r['value']:g} | {r['seeds']} | "
+            f"{100 * r['fleet_pooled']:+.2f} % ({100 * r['ref_fleet_pooled']:+.2f} %) | "
+            f"{100 * r['ramp_pooled']:+.1f} % ({100 * r['ref_ramp_pooled']:+.1f} %) | "
+            f"{100 * r['kept_fleet_pooled']:.0f} % / {100 * r['kept_ramp_pooled']:.0f} % | "
+            f"{100 * r['mean_saving']:+.2f} % ({100 * r['ref_mean_saving']:+.2f} %) | "
+            f"{100 * r['kept_mean']:.0f} % ({100 * r['kept_mean_lo']:.0f}-"
+            f"{100 * r['kept_mean_hi']:.0f} %) | {100 * r['diff_sd']:.1f} points | "
+            f"{r['collisions']} |")
+    return "\n".join(out) + "\n"
 
 
 def plot_sweep(sweep: Sweep, rows: list[dict[str, Any]], path: Path) -> None:

@@ -35,9 +35,10 @@ def _track(seed=3, n=400, rate=25.0, outliers=True):
 
 def test_one_pass_over_the_whole_track_equals_the_offline_robust_smoother():
     # block_s longer than the track: no pass before flush(), then one pass over every sample,
-    # which must be the offline smoother exactly (the scalar algebra against numpy's).
+    # which must be the offline smoother exactly (the scalar algebra against numpy's) when the
+    # streaming smoother is given the offline rule for outliers (a hard 4-sigma gate only).
     t, z, *_ = _track()
-    out = _feed(StreamSmoother(lag_s=0.5, block_s=1e6), t, z)
+    out = _feed(StreamSmoother(lag_s=0.5, block_s=1e6, gate=16.0, huber=0.0), t, z)
     off = denoise_robust(t, z)
     got = np.array([(o.pos_m, o.speed_mps, o.accel_mps2, o.pos_std_m, o.accel_std_mps2)
                     for o in out])
@@ -134,3 +135,34 @@ def test_blended_output_is_smoother_than_the_exact_fixed_lag_smoother():
     share = {k: f / n for k, (f, n) in flagged.items()}
     assert share["exact"] > 0.6
     assert share["blend"] < 0.5 * share["exact"]
+
+
+def _sparse_track(seed: int, rate: float = 2.0, n: int = 240):
+    """A camera seen twice a second, as the SUMO evaluation samples it: 0.5 m noise and 2 %
+    outliers of 2-4 m, at a steady 25 m/s."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / rate
+    x = 25.0 * t
+    z = x + rng.normal(0.0, 0.5, n)
+    hit = rng.random(n) < 0.02
+    z[hit] += rng.uniform(2.0, 4.0, hit.sum()) * rng.choice([-1.0, 1.0], hit.sum())
+    return t, z, x
+
+
+def test_the_default_outlier_rule_does_not_diverge_on_sparse_samples():
+    # With a hard 4-sigma gate alone, an outlier that passes the gate kicks the speed, the true
+    # positions after it fail the gate, and the filter dead-reckons on the wrong speed until it
+    # re-initialises: metres of error. The default (Huber weight, wider gate) stays close.
+    err: dict[str, list[float]] = {"default": [], "gate only": []}
+    for seed in range(30):
+        t, z, x = _sparse_track(seed)
+        for name, kw in (("default", {}), ("gate only", {"gate": 16.0, "huber": 0.0})):
+            sm = StreamSmoother(q=0.5, meas_std_m=0.5, **kw)
+            for ti, zi, xi in zip(t, z, x, strict=True):
+                sm.update(float(ti), float(zi))
+                err[name].append(abs(sm.current().pos_m - xi))
+    worst = {k: float(np.max(v)) for k, v in err.items()}
+    tail = {k: float(np.quantile(v, 0.999)) for k, v in err.items()}
+    assert worst["gate only"] > 15.0, worst  # the failure this rule is there for
+    assert worst["default"] < 6.0, worst     # one outlier's bounded pull, no run-away
+    assert tail["default"] < 0.4 * tail["gate only"], tail

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -186,6 +187,41 @@ def test_gap_mode_keeps_its_gap_between_cycles():
     first = advise(veh, GEO, p)
     again = advise(veh, GEO, p, first.memory)
     assert again.advice[0].leader_id == first.advice[0].leader_id
+
+
+def _marginal_gap(sd: float) -> list[VehicleState]:
+    """An R2 vehicle level with a mainline gap 1 m longer than it needs at 24 m/s (headways of
+    2.5 + 0.5 * 24 m both sides, 5-m cars), and long gaps ahead and behind it."""
+    lane = [main("m0", 150.0, 24.0), main("m1", -20.0, 24.0), main("m2", -60.0, 24.0),
+            main("m3", -250.0, 24.0)]
+    lane = [dataclasses.replace(m, pos_sd_m=sd, speed_sd_mps=sd) for m in lane]
+    return [r2("a", -40.0, 24.0)] + lane
+
+
+def test_gap_margin_changes_nothing_when_the_states_are_exact():
+    veh = _marginal_gap(0.0)
+    for k in (0.0, 2.0, 5.0):
+        assert advise(veh, GEO, params("gap", **{"guidance.gap.sigma_k": k})).advice == \
+            advise(veh, GEO, params("gap", **{"guidance.gap.sigma_k": 0.0})).advice
+
+
+def test_gap_margin_needs_room_to_take_up_a_gap_and_keeps_a_chosen_one():
+    veh = _marginal_gap(0.5)  # the 1 m to spare is 1.4 sd of the estimated gap length
+    exact = params("gap", **{"guidance.gap.sigma_k": 0.0})
+    assert advise(veh, GEO, exact).advice[0].leader_id == "m1"
+    k2 = params("gap", **{"guidance.gap.sigma_k": 2.0})
+    assert advise(veh, GEO, k2).advice[0].leader_id != "m1"  # not fit by 2 sd: not taken up
+    kept = advise(veh, GEO, k2, {"a": "m1"})
+    assert kept.advice[0].leader_id == "m1"  # chosen before and not 2 sd short: kept
+    short = [dataclasses.replace(v, distance_m=v.distance_m + 3.0) if v.vehicle_id == "m2"
+             else v for v in veh]  # now 2 m short: more than 2 sd (1.4 m)
+    assert advise(short, GEO, k2, {"a": "m1"}).advice[0].leader_id != "m1"
+
+
+def test_negative_standard_deviation_rejected():
+    bad = dataclasses.replace(r2("x", -10.0, 10.0), pos_sd_m=-0.1)
+    with pytest.raises(GuidanceInputError, match="vehicle 'x'.*standard deviation"):
+        advise([bad], GEO, params())
 
 
 @pytest.mark.parametrize("bad, needle", [

@@ -213,3 +213,22 @@ def test_mainline_vehicles_get_their_own_process_noise_when_asked():
     same = Perception(_cfg(noise=0.5, mode="stream"), seed=1)  # default 0: the same q
     same.observe([VehicleState("m1", Part.MAINLINE, 812.5, 27.1, 0.0, 0, False, 5.0)], 0.5)
     assert same.smoothers["m1"].q == pytest.approx(cfg.params["sim.perception.q"])
+
+
+def test_estimates_carry_the_smoothers_standard_deviations():
+    # Guidance's gap margins read these: the stream smoother's own position and speed sd.
+    cfg = _cfg(noise=0.5, outliers=0.02, mode="stream")
+    p = Perception(cfg, seed=3)
+    sds = []
+    for k in range(1, 61):
+        t = k * STEP_S
+        truth = VehicleState("m1", Part.MAINLINE, 50.0 + 20.0 * t, 20.0, 0.0, 0, False, 5.0)
+        (seen,) = p.observe([truth], t)
+        sds.append((seen.pos_sd_m, seen.speed_sd_mps))
+    pos_sd, speed_sd = sds[-1]
+    assert 0.1 < pos_sd < 0.5   # below one sample's 0.5 m, above nothing
+    assert 0.1 < speed_sd < 2.0
+    exact = Perception(config.load(), seed=3)
+    truth = VehicleState("m1", Part.MAINLINE, 50.0, 20.0, 0.0, 0, False, 5.0)
+    (seen,) = exact.observe([truth], 0.5)
+    assert (seen.pos_sd_m, seen.speed_sd_mps) == (0.0, 0.0)  # no noise: known exactly

@@ -185,3 +185,36 @@ def test_sweep_writes_its_outputs_and_resumes(tmp_path):
     assert len(done) == 1 and (done[0]["point"], done[0]["seed"]) == (
         json.loads(lines[3])["point"], json.loads(lines[3])["seed"])
     assert "| paper | 200 |" in (tmp_path / "table.md").read_text()
+
+
+def test_kept_share_is_paired_with_the_ground_truth_series_seed_by_seed():
+    from sim.sweep import Series, Sweep, kept_rows, kept_table, point_key
+
+    truth, noisy = Series("ground truth", {}), Series("noisy", {})
+    sweep = Sweep("t", "test", "sim.ramp_vph", "ramp", (300.0,), (truth, noisy), paper={})
+
+    def arm(fuel: float, ramp: float) -> dict:
+        return {"fuel_g": fuel, "fuel_g_ramp": ramp, "collisions": 0}
+
+    done = {}
+    # seed 1: baseline 100 g (ramp 20), truth-guided 98 (ramp 18), noisy-guided 99 (ramp 19)
+    # seed 2: baseline 200 g (ramp 40), truth-guided 196 (ramp 36), noisy-guided 194 (ramp 38)
+    for seed, base, t, n in ((1, (100, 20), (98, 18), (99, 19)),
+                             (2, (200, 40), (196, 36), (194, 38))):
+        done[(point_key(truth, "sim.ramp_vph", 300.0), seed)] = (arm(*base), arm(*t))
+        done[(point_key(noisy, "sim.ramp_vph", 300.0), seed)] = (arm(*base), arm(*n))
+    (row,) = kept_rows(sweep, done, [1, 2], [300.0])
+    assert row["series"] == "noisy" and row["seeds"] == 2
+    assert row["ref_fleet_pooled"] == pytest.approx(6 / 300)    # 1 - 294/300
+    assert row["fleet_pooled"] == pytest.approx(7 / 300)        # 1 - 293/300
+    assert row["kept_fleet_pooled"] == pytest.approx(7 / 6)
+    assert row["kept_ramp_pooled"] == pytest.approx((3 / 60) / (6 / 60))
+    # per seed: truth saves 2 % and 2 %, noisy 1 % and 3 %: mean 2 % against 2 %, kept 100 %,
+    # differences -1 and +1 points (SD 1.41 points), 95 % half-width 1.96 * 1.41 / sqrt 2
+    assert row["kept_mean"] == pytest.approx(1.0)
+    assert row["diff_sd"] == pytest.approx(math.sqrt(2) / 100)
+    assert row["kept_mean_hi"] - 1.0 == pytest.approx(1.96 * 0.01 / 0.02)
+    assert "| noisy | 300 | 2 |" in kept_table([row])
+    # no reference series: nothing to pair with
+    assert kept_rows(Sweep("t", "t", "sim.ramp_vph", "r", (300.0,), (noisy,), paper={}), done,
+                     [1, 2], [300.0]) == []

@@ -31,6 +31,8 @@ from services.denoise.core import (
     denoise,
     denoise_camera,
 )
+from services.denoise.streaming import GATE as STREAM_GATE
+from services.denoise.streaming import HUBER as STREAM_HUBER
 from services.denoise.streaming import StreamSmoother
 
 REPO = Path(__file__).resolve().parents[2]
@@ -578,8 +580,10 @@ def run(n_seeds: int = 20, out: Path = Path("out/eval/denoise"), quick: bool = F
                           f"{p['savgol']['order']}, kalman_rts q {p['kalman_rts']['q']}, "
                           f"robust_camera q {p['robust_camera']['q']}"
                           for r, p in params.items())
-              + f". robust and the streaming rows use their defaults (q {ROBUST_Q:g}, gate 16; "
-              f"robust_camera's own default is q {ROBUST_CAMERA_Q:g}). "
+              + f". robust and the streaming rows use their defaults (q {ROBUST_Q:g}; robust "
+              f"and robust-fixedlag gate 16, the two streaming-smoother rows Huber "
+              f"{STREAM_HUBER:g} sigma and gate {STREAM_GATE:g}; robust_camera's own default is "
+              f"q {ROBUST_CAMERA_Q:g}). "
               "Drone runs "
               "with the 10 Hz parameters, HIGH-SIM with the 30 Hz ones (positions in m under "
               f"an assumed scale: {CAR_LENGTH_M} m per fitted box length). RMSEs pooled over "

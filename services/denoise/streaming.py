@@ -1,7 +1,8 @@
 """Streaming form of the ``robust`` smoother: per-track, bounded lag, bounded memory, cheap.
 
-``StreamSmoother.update(t, x)`` runs one gated constant-acceleration Kalman step (the same
-model, gate and re-initialisation as ``core.denoise_robust``) written out in scalar arithmetic,
+``StreamSmoother.update(t, x)`` runs one constant-acceleration Kalman step (the model and
+re-initialisation of ``core.denoise_robust``, with a Huber weight on large innovations and a
+wider hard gate, see HUBER) written out in scalar arithmetic,
 because per-track updates are tiny and numpy's per-call overhead would dominate them. Every
 ``block_s`` it runs one RTS backward pass over the samples it still holds and emits the samples
 that are at least ``lag_s`` old.
@@ -31,6 +32,15 @@ from dataclasses import dataclass
 from services.denoise.core import ROBUST_Q, DenoiseInputError, SampleEstimate
 
 __all__ = ["StreamSmoother"]
+
+# Outliers: an innovation beyond HUBER sigmas counts as HUBER sigmas (bounded influence); one
+# beyond sqrt(GATE) sigmas is skipped, and reinit_after skips in a row start a new segment.
+# A hard 4-sigma gate alone (gate 16, huber 0: core.denoise_robust's rule) diverges on sparse
+# samples: an outlier that passes the gate kicks the speed, the true positions that follow then
+# fail the gate, and the track is dead-reckoned on the wrong speed until re-initialised (at a
+# 2 Hz camera, 2.5 s and errors of 10-20 m; docs/DENOISE.md).
+HUBER = 3.0
+GATE = 64.0
 
 
 class _N:
@@ -152,12 +162,16 @@ class StreamSmoother:
     lag_s (s, default 0.5): a sample is emitted once it is at least this old; keep it at least
     reinit_after samples long, so that a re-initialisation only revises samples not yet
     emitted. block_s (s, default 0.4): how often a backward pass runs; the emitted lag is at
-    most lag_s + block_s. Other parameters as ``core.denoise_robust``.
+    most lag_s + block_s. huber (sigmas, default HUBER; 0 turns it off): innovations beyond it
+    are down-weighted to count as that many sigmas; gate (squared sigmas, default GATE): beyond
+    it a sample is skipped. gate 16 with huber 0 is ``core.denoise_robust``'s rule. Other
+    parameters as ``core.denoise_robust``.
     """
 
     def __init__(self, lag_s: float = 0.5, block_s: float = 0.4, *, q: float = ROBUST_Q,
-                 meas_std_m: float = 0.3, gate: float = 16.0, reinit_after: int = 5,
-                 init_speed_std_mps: float = 30.0, init_accel_std_mps2: float = 3.0):
+                 meas_std_m: float = 0.3, gate: float = GATE, reinit_after: int = 5,
+                 init_speed_std_mps: float = 30.0, init_accel_std_mps2: float = 3.0,
+                 huber: float = HUBER):
         for name, v in (("lag_s", lag_s), ("block_s", block_s)):
             if not (math.isfinite(v) and v >= 0):
                 raise DenoiseInputError(f"{name} must be finite and >= 0, got {v}")
@@ -170,6 +184,7 @@ class StreamSmoother:
         self.q = float(q)
         self.r = float(meas_std_m) ** 2
         self.gate = float(gate)
+        self.huber = float(huber)
         self.reinit_after = int(reinit_after)
         self.p0 = (self.r, 0.0, 0.0, init_speed_std_mps ** 2, 0.0, init_accel_std_mps2 ** 2)
         self.nodes: deque[_N] = deque()
@@ -196,7 +211,8 @@ class StreamSmoother:
         mp, pp = _predict(prev.mf, prev.pf, dt, self.q)
         s = pp[0] + self.r
         innov = z - mp[0]
-        if innov * innov > self.gate * s:
+        i2 = innov * innov
+        if i2 > self.gate * s:
             self.counters.rejected += 1
             self._rejected.append((t, z))
             if len(self._rejected) >= self.reinit_after:
@@ -211,6 +227,10 @@ class StreamSmoother:
             nodes.append(_N(t, dt, self.seg, False, mp, pp, mp, pp))
             return
         self._rejected = []
+        if self.huber > 0 and i2 > self.huber * self.huber * s:
+            # Huber: an innovation beyond huber sigmas moves the state as far as one of
+            # huber sigmas would (its measurement variance is inflated to make it so).
+            s = i2 / (self.huber * self.huber)
         k0, k1, k2 = pp[0] / s, pp[1] / s, pp[2] / s
         mf = (mp[0] + k0 * innov, mp[1] + k1 * innov, mp[2] + k2 * innov)
         pf = (pp[0] - k0 * pp[0], pp[1] - k0 * pp[1], pp[2] - k0 * pp[2],
@@ -269,6 +289,8 @@ class StreamSmoother:
             s = p[0] + r
             innov = float(x_obs) - m[0]
             if innov * innov <= self.gate * s:
+                if self.huber > 0 and innov * innov > self.huber * self.huber * s:
+                    s = innov * innov / (self.huber * self.huber)
                 k0, k1, k2 = p[0] / s, p[1] / s, p[2] / s
                 m = (m[0] + k0 * innov, m[1] + k1 * innov, m[2] + k2 * innov)
                 p = (p[0] - k0 * p[0], p[1] - k0 * p[1], p[2] - k0 * p[2],

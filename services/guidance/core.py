@@ -46,7 +46,9 @@ class VehicleState:
 
     distance_m is measured along the vehicle's road part from that part's start (the mainline from
     where traffic enters the site); lane counts mainline lanes from the outer one (0); it is
-    ignored on the ramp parts."""
+    ignored on the ramp parts. pos_sd_m and speed_sd_mps are the standard deviations of the
+    estimate (the denoiser's); 0 means the state is known exactly, as in the noise-free
+    simulation."""
 
     vehicle_id: str
     part: Part
@@ -56,6 +58,8 @@ class VehicleState:
     lane: int = 0
     equipped: bool = False
     length_m: float = 5.0
+    pos_sd_m: float = 0.0      # the estimator's standard deviations (0: known exactly)
+    speed_sd_mps: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -106,6 +110,7 @@ class GuidanceParams:
     gap_horizon_s: float
     gap_candidates: int
     advise_in_r3: str = "mode"  # mode | always | never
+    gap_sigma_k: float = 0.0    # mode gap: gap-length margins of k standard deviations
 
     @staticmethod
     def from_config(params: Mapping[str, Any], mainline_speed_limit_mps: float) -> GuidanceParams:
@@ -130,6 +135,7 @@ class GuidanceParams:
             gap_horizon_s=params["guidance.gap.horizon_s"],
             gap_candidates=params["guidance.gap.candidates"],
             advise_in_r3=params["guidance.advise_in_r3"],
+            gap_sigma_k=params["guidance.gap.sigma_k"],
         )
 
 
@@ -187,9 +193,13 @@ def _check(snapshot: Sequence[VehicleState], geo: Geometry) -> None:
         if v.vehicle_id in seen:
             raise GuidanceInputError(f"vehicle '{v.vehicle_id}' appears twice in the snapshot")
         seen.add(v.vehicle_id)
-        for name in ("distance_m", "speed_mps", "accel_mps2", "length_m"):
+        for name in ("distance_m", "speed_mps", "accel_mps2", "length_m", "pos_sd_m",
+                     "speed_sd_mps"):
             if not math.isfinite(getattr(v, name)):
                 raise GuidanceInputError(f"vehicle '{v.vehicle_id}': {name} is not finite")
+        if v.pos_sd_m < 0 or v.speed_sd_mps < 0:
+            raise GuidanceInputError(
+                f"vehicle '{v.vehicle_id}': a standard deviation is negative")
         if v.speed_mps < 0:
             raise GuidanceInputError(
                 f"vehicle '{v.vehicle_id}': speed_mps {v.speed_mps} is negative")
@@ -272,24 +282,34 @@ class _Slot:
     offset_m: float  # predicted ego - centre at the merge on a natural acceleration profile
 
 
-def _slots(x_virtual: float, v: float, length_m: float, lane: Sequence[_Placed],
-           p: GuidanceParams) -> list[_Slot]:
-    """Mode gap: the gaps of the outer lane (front first) that are long enough for the ego."""
+def _slots(x_virtual: float, ego: VehicleState, lane: Sequence[_Placed],
+           p: GuidanceParams, keep: str | None = "") -> list[_Slot]:
+    """Mode gap: the gaps of the outer lane (front first) that are long enough for the ego.
+
+    With estimates that carry standard deviations and gap_sigma_k = k > 0, a gap must have k
+    standard deviations of its length to spare to be taken up, while the gap behind `keep`
+    (the front vehicle of the gap chosen last cycle; "" for none) is kept until it is k of them
+    short: estimation noise alone neither makes a marginal gap look usable nor a chosen one
+    look lost. With exact states (all standard deviations 0) k changes nothing."""
     out = []
     n = len(lane)
+    v = ego.speed_mps
     v_free = p.idm.v_max_mps
     # lane[idx] is the first vehicle at or behind the ego; only a few gaps either side count.
     idx = next((i for i, x in enumerate(lane) if x.station <= x_virtual), n)
     for k in range(max(0, idx - p.gap_candidates), min(n, idx + p.gap_candidates) + 1):
         front = lane[k - 1] if k >= 1 else None
         back = lane[k] if k < n else None
-        speeds = [x.v.speed_mps for x in (front, back) if x is not None]
-        v_gap = sum(speeds) / len(speeds) if speeds else v_free
+        ends = [x for x in (front, back) if x is not None]
+        v_gap = sum(x.v.speed_mps for x in ends) / len(ends) if ends else v_free
         s_lead = p.idm.s_min_m + p.min_lead_gap_s * v_gap
         s_lag = p.idm.s_min_m + p.min_lag_gap_s * v_gap
         hi = front.station - front.v.length_m - s_lead if front is not None else math.inf
-        lo = back.station + length_m + s_lag if back is not None else -math.inf
-        if lo > hi:
+        lo = back.station + ego.length_m + s_lag if back is not None else -math.inf
+        margin = p.gap_sigma_k * math.sqrt(sum(x.v.pos_sd_m ** 2 for x in ends))
+        if (front.v.vehicle_id if front is not None else None) == keep:
+            margin = -margin
+        if hi - lo < margin:
             continue
         if math.isinf(hi) and math.isinf(lo):
             centre = x_virtual
@@ -390,7 +410,8 @@ def advise(snapshot: Sequence[VehicleState], geo: Geometry, p: GuidanceParams,
             reason = f"{where}: follow nearest vehicle ahead on the merged order"
         else:
             lane = sorted(outer + claimed, key=lambda x: -x.station)
-            slots = _slots(x_v, g.v.speed_mps, g.v.length_m, lane, p)
+            prev = memory.get(g.v.vehicle_id, "")
+            slots = _slots(x_v, g.v, lane, p, keep=prev)
             # Ramp order is fixed: no slot ahead of a gap already claimed by a ramp vehicle
             # in front of this one.
             if claimed:
@@ -403,7 +424,6 @@ def advise(snapshot: Sequence[VehicleState], geo: Geometry, p: GuidanceParams,
                 chosen[g.v.vehicle_id] = None
                 continue
             best = min(slots, key=_slot_cost)
-            prev = memory.get(g.v.vehicle_id, "")
             kept = [sl for sl in slots if (sl.front.v.vehicle_id if sl.front else None) == prev]
             if kept and _slot_cost(kept[0]) < _slot_cost(best) + 15.0:
                 best = kept[0]

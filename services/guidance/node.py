@@ -63,7 +63,8 @@ class GuidanceNode:
             return None
         self.last_cycle = cycle
         snapshot = [VehicleState(t.vehicle_id, Part(t.part), t.distance_m, t.speed_mps,
-                                 t.accel_mps2, t.lane, t.equipped, t.length_m)
+                                 t.accel_mps2, t.lane, t.equipped, t.length_m, t.pos_std_m,
+                                 t.speed_std_mps)
                     for t in msg.trajectories]
         try:
             g = advise(snapshot, self.geo, self.params, self.memory)
