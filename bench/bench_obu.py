@@ -160,7 +160,7 @@ def run(n: int, seconds: float, rate_hz: float) -> dict:
                 if not size_bytes:
                     entry = radio.obus[obu_ids(n)[0]]
                     size_bytes = len(radio.security.seal(
-                        p.MsgType.INSTRUCTION, entry.last_body, entry.obu_id, now)[1])
+                        p.MsgType.INSTRUCTION, entry.last_advice(), entry.obu_id, now)[1])
                     payload = b"AN" + bytes(size_bytes - 2)
                 wait_and_poll(radio, t_next + period_s / 2)
                 t0 = time.perf_counter_ns()

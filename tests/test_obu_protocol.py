@@ -619,3 +619,34 @@ def test_display_of_stale_advice_shows_no_speed():
     board2 = AdviceBoard()
     board2.on_instruction(1, _instruction(distance_to_merge_m=None), NOW)
     assert "merge distance unknown" in "\n".join(render(board2.view(NOW)))
+
+
+@settings(max_examples=300, deadline=None)
+@given(vehicle_id=st.text(min_size=1, max_size=8), reason=st.text(max_size=30),
+       speed=st.one_of(st.floats(0, 80), st.integers(0, 80)),
+       accel=st.floats(-10, 10), valid=st.integers(1, p.I64_MAX),
+       issued=st.integers(1, p.I64_MAX),
+       dist=st.one_of(st.none(), st.floats(0, 1e9), st.integers(0, 10_000)))
+def test_instruction_bytes_are_the_structs_encoding(vehicle_id, reason, speed, accel, valid,
+                                                     issued, dist):
+    # The radio's hot path encodes advice without building the Struct: it must write exactly
+    # the bytes the Struct's encoding writes, defaults omitted included.
+    body = p.Instruction(vehicle_id=vehicle_id, obu_id="obu-1", speed_mps=speed,
+                         accel_mps2=accel, reason=reason, valid_until_ns=valid,
+                         issued_ns=issued, distance_to_merge_m=dist)
+    fast = p.instruction_bytes(vehicle_id, "obu-1", speed, accel, reason, valid, issued, dist)
+    assert fast == p.encode_body(p.MsgType.INSTRUCTION, body, check=False)
+
+
+def test_link_sealer_packs_what_pack_packs():
+    key = bytes(range(32))
+    sealer = p.LinkSealer("rsu-1", "obu-1", 7, key)
+    body = p.encode_body(p.MsgType.INSTRUCTION, _instruction())
+    for seq, t in ((1, NOW), (2**40, NOW + 1), (p.I64_MAX, p.I64_MAX)):
+        assert sealer.pack(p.MsgType.INSTRUCTION, body, seq, t) == p.pack(
+            p.MsgType.INSTRUCTION, body, sender_id="rsu-1", recipient_id="obu-1", key_id=7,
+            seq=seq, t_ns=t, key=key)
+    with pytest.raises(ValueError, match="out of range"):
+        sealer.pack(p.MsgType.INSTRUCTION, body, -1, NOW)
+    with pytest.raises(ValueError, match="does not fit"):
+        sealer.pack(p.MsgType.INSTRUCTION, bytes(p.MAX_BODY_BYTES + 1), 1, NOW)

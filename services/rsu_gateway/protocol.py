@@ -425,18 +425,72 @@ def open_tag(data: bytes | bytearray | memoryview, key: bytes) -> None:
         raise ProtocolError(Reason.BAD_TAG, "")
 
 
-def pack(msg_type: MsgType, body_bytes: bytes, *, sender_id: str, recipient_id: str,
-         key_id: int, seq: int, t_ns: int, key: bytes) -> bytes:
-    """A datagram from already encoded body bytes (tests use this to sign malformed bodies)."""
+def _signed(msg_type: MsgType, body_bytes: bytes, sender: bytes, recipient: bytes,
+            key_id: int, seq: int, t_ns: int) -> bytes:
+    """Header and body, the part the tag covers (sender and recipient already packed)."""
     if not 0 < t_ns <= I64_MAX or not 0 <= seq <= I64_MAX or not 0 <= key_id < 2**32:
         raise ValueError("t_ns, seq or key_id out of range")
     if len(body_bytes) > MAX_BODY_BYTES:
         raise ValueError(f"body of {len(body_bytes)} bytes does not fit a datagram "
                          f"({MAX_BODY_BYTES} at most)")
-    head = HEADER.pack(MAGIC, VERSION, int(msg_type), len(body_bytes), _pack_id(sender_id),
-                       _pack_id(recipient_id), key_id, seq, t_ns)
-    signed = head + body_bytes
+    return HEADER.pack(MAGIC, VERSION, int(msg_type), len(body_bytes), sender, recipient,
+                       key_id, seq, t_ns) + body_bytes
+
+
+def pack(msg_type: MsgType, body_bytes: bytes, *, sender_id: str, recipient_id: str,
+         key_id: int, seq: int, t_ns: int, key: bytes) -> bytes:
+    """A datagram from already encoded body bytes (tests use this to sign malformed bodies)."""
+    signed = _signed(msg_type, body_bytes, _pack_id(sender_id), _pack_id(recipient_id), key_id,
+                     seq, t_ns)
     return signed + _tag(key, signed)
+
+
+class LinkSealer:
+    """pack() for one link (sender, recipient, key id and key fixed): the ids are checked and
+    packed and the HMAC keyed once, for a sender with many datagrams to seal per second. Its
+    datagrams are byte for byte pack()'s."""
+
+    __slots__ = ("_inner", "_key_id", "_outer", "_recipient", "_sender")
+
+    def __init__(self, sender_id: str, recipient_id: str, key_id: int, key: bytes) -> None:
+        self._sender = _pack_id(sender_id)
+        self._recipient = _pack_id(recipient_id)
+        self._key_id = key_id
+        # HMAC-SHA256 (RFC 2104) on hashlib's objects directly: the hash states after the
+        # padded key, copied per datagram (hmac.HMAC's Python wrappers cost as much again).
+        block = hashlib.sha256().block_size
+        k = hashlib.sha256(key).digest() if len(key) > block else key
+        k = k.ljust(block, b"\0")
+        self._inner = hashlib.sha256(bytes(b ^ 0x36 for b in k))
+        self._outer = hashlib.sha256(bytes(b ^ 0x5C for b in k))
+
+    def pack(self, msg_type: MsgType, body_bytes: bytes, seq: int, t_ns: int) -> bytes:
+        signed = _signed(msg_type, body_bytes, self._sender, self._recipient, self._key_id,
+                         seq, t_ns)
+        inner = self._inner.copy()
+        inner.update(signed)
+        outer = self._outer.copy()
+        outer.update(inner.digest())
+        return signed + outer.digest()[:TAG_BYTES]
+
+
+def instruction_bytes(vehicle_id: str, obu_id: str, speed_mps: float, accel_mps2: float,
+                      reason: str, valid_until_ns: int, issued_ns: int,
+                      distance_to_merge_m: float | None) -> bytes:
+    """The encoded body of the Instruction with these fields, byte for byte what
+    encode_body(MsgType.INSTRUCTION, Instruction(...), check=False) writes, without building
+    the Struct (whose own checks cost as much as the rest of the encoding): for a sender whose
+    values are already checked, as the RSU radio's are. The map's keys in the Struct's field
+    order, fields at their defaults omitted (omit_defaults)."""
+    d: dict[str, Any] = {"vehicle_id": vehicle_id, "obu_id": obu_id, "speed_mps": speed_mps,
+                         "accel_mps2": accel_mps2}
+    if reason:
+        d["reason"] = reason
+    d["valid_until_ns"] = valid_until_ns
+    d["issued_ns"] = issued_ns
+    if distance_to_merge_m is not None:
+        d["distance_to_merge_m"] = distance_to_merge_m
+    return _ENCODER.encode(d)
 
 
 def seal(msg_type: MsgType, body: _Body, *, sender_id: str, recipient_id: str, key_id: int,

@@ -23,6 +23,7 @@ import logging
 import socket
 import time
 from collections.abc import Callable, Iterable, Mapping
+from typing import Any
 
 from schemas.messages import ObuInstruction
 from services.rsu_gateway import protocol as p
@@ -78,6 +79,20 @@ class ObuEntry:
     heartbeats: int = 0
     last_seq: int = 0  # the last downlink sequence number sent to it
     last_body: p.Instruction | p.NoAdvice | None = None
+    # The last instruction as the fields send() encoded it, until last_advice() needs the
+    # Struct (building one per datagram would cost a tenth of the send path).
+    last_fields: tuple[Any, ...] | None = None
+
+    def last_advice(self) -> p.Instruction | p.NoAdvice | None:
+        """The body of the last instruction or withdrawal sent to this OBU."""
+        if self.last_fields is not None:
+            (vid, oid, speed, accel, reason, valid, issued, dist) = self.last_fields
+            self.last_body = p.Instruction(vehicle_id=vid, obu_id=oid, speed_mps=speed,
+                                           accel_mps2=accel, reason=reason,
+                                           valid_until_ns=valid, issued_ns=issued,
+                                           distance_to_merge_m=dist)
+            self.last_fields = None
+        return self.last_body
 
 
 @dataclasses.dataclass
@@ -137,7 +152,7 @@ class SendReport:
 @dataclasses.dataclass(slots=True)
 class _Pending:
     sent_ns: int
-    body: p.Instruction | p.NoAdvice
+    body: p.NoAdvice | None  # a withdrawal is resent when unacknowledged; advice is not
     retries: int
 
 
@@ -272,7 +287,7 @@ class RsuRadio:
     def _reply_to_registration(self, entry: ObuEntry, now_ns: int) -> None:
         """Tell a (re)registering OBU that it is heard: its advice again if it has one still
         valid (an OBU that restarted has lost it), otherwise 'no advice'."""
-        body = entry.last_body
+        body = entry.last_advice()
         if isinstance(body, p.Instruction) and body.valid_until_ns > now_ns:
             if self._transmit(entry, p.MsgType.INSTRUCTION, body, now_ns, retries=0):
                 self.counters.sent_replies += 1
@@ -335,10 +350,11 @@ class RsuRadio:
             # a full send buffer (non-blocking) or an unreachable address: the datagram is lost
             self.counters.send_errors += 1
             return False
-        entry.last_seq, entry.last_body = seq, body
+        entry.last_seq, entry.last_body, entry.last_fields = seq, body, None
         key = (entry.obu_id, seq)
         sent_ns = self.timer()
-        self._pending[key] = _Pending(sent_ns, body, retries)
+        self._pending[key] = _Pending(sent_ns, body if isinstance(body, p.NoAdvice) else None,
+                                      retries)
         self._deadlines.append((sent_ns + self._ack_timeout_ns, key))
         return True
 
@@ -363,6 +379,37 @@ class RsuRadio:
             accel_mps2=accel_mps2, reason=reason,
             valid_until_ns=min(inst.valid_until_ns, p.I64_MAX), issued_ns=issued_ns,
             distance_to_merge_m=distance_m)
+
+    def _send_instruction(self, inst: ObuInstruction, entry: ObuEntry,
+                          distance_m: float | None, now_ns: int) -> bool:
+        """_transmit(*_body(inst)) for advice, without building the body's Struct: the fields
+        are clipped as _body clips them and encoded by protocol.instruction_bytes (the same
+        bytes, tests/test_obu_protocol.py). The hot path of a cycle's send()."""
+        speed_mps = min(inst.speed_mps, _SPEED_MAX_MPS)
+        accel_mps2 = max(-_ACCEL_MAX_MPS2, min(_ACCEL_MAX_MPS2, inst.accel_mps2))
+        if speed_mps != inst.speed_mps or accel_mps2 != inst.accel_mps2:
+            self.counters.clipped += 1
+        if distance_m is not None and not 0.0 <= distance_m <= 1e9:
+            distance_m = None  # unknown rather than wrong
+        reason = inst.reason
+        if len(reason) * 4 > p.MAX_REASON_BYTES:  # only a long text can be too many bytes
+            reason = p.clip_utf8(reason, p.MAX_REASON_BYTES)
+        fields = (inst.vehicle_id, entry.obu_id, speed_mps, accel_mps2, reason,
+                  min(inst.valid_until_ns, p.I64_MAX), min(inst.t_ns or now_ns, p.I64_MAX),
+                  distance_m)
+        seq, data = self.security.seal_bytes(p.MsgType.INSTRUCTION, p.instruction_bytes(*fields),
+                                             entry.obu_id, now_ns)
+        try:
+            self.sock.sendto(data, entry.addr)
+        except OSError:
+            self.counters.send_errors += 1
+            return False
+        entry.last_seq, entry.last_body, entry.last_fields = seq, None, fields
+        key = (entry.obu_id, seq)
+        sent_ns = self.timer()
+        self._pending[key] = _Pending(sent_ns, None, 0)
+        self._deadlines.append((sent_ns + self._ack_timeout_ns, key))
+        return True
 
     def send(self, instructions: Iterable[ObuInstruction], obu_of: Mapping[str, str],
              distance_to_merge_m: Mapping[str, float] | None = None, *, trace: bool = False
@@ -393,14 +440,18 @@ class RsuRadio:
                 continue
             distance_m = distance_to_merge_m.get(inst.vehicle_id) if distance_to_merge_m \
                 else None
-            mtype, body = self._body(inst, obu_id, distance_m, now_ns)
-            if self._transmit(entry, mtype, body, now_ns, retries=0):
+            if inst.withdraw:
+                mtype, body = self._body(inst, obu_id, distance_m, now_ns)
+                ok = self._transmit(entry, mtype, body, now_ns, retries=0)
+            else:
+                ok = self._send_instruction(inst, entry, distance_m, now_ns)
+            if ok:
                 report.sent += 1
                 report.outcomes.append("sent")
-                if mtype is p.MsgType.INSTRUCTION:
-                    c.sent_instructions += 1
-                else:
+                if inst.withdraw:
                     c.sent_withdrawals += 1
+                else:
+                    c.sent_instructions += 1
             else:
                 report.send_errors += 1
                 report.outcomes.append("send_error")

@@ -142,13 +142,14 @@ class _Link:
     """The state of one OBU's link at one end: its keys, the replay window of what comes in,
     and the sequence counter of what goes out."""
 
-    __slots__ = ("key_id", "keys", "next_seq", "window")
+    __slots__ = ("key_id", "keys", "next_seq", "sealer", "window")
 
     def __init__(self, key: ObuKey, window: int) -> None:
         self.key_id = key.key_id
         self.keys = p.link_keys(key.key)
         self.window = ReplayWindow(window)
         self.next_seq: int | None = None
+        self.sealer: p.LinkSealer | None = None  # the RSU end's downlink sealer
 
     def take_seq(self, now_ns: int) -> int:
         if self.next_seq is None:
@@ -163,6 +164,9 @@ def _check_fresh(t_ns: int, now_ns: int, skew_ns: int) -> None:
         raise p.ProtocolError(p.Reason.STALE, f"{(now_ns - t_ns) / 1e9:.3f} s old")
     if t_ns > now_ns + skew_ns:
         raise p.ProtocolError(p.Reason.FUTURE, f"{(t_ns - now_ns) / 1e9:.3f} s ahead")
+
+
+_DOWNLINK = frozenset(t for t in p.MsgType if not t.uplink)
 
 
 class RsuSecurity:
@@ -197,6 +201,7 @@ class RsuSecurity:
             if key is None:
                 return None
             link = self._links[obu_id] = _Link(key, self.config.replay_window)
+            link.sealer = p.LinkSealer(self.rsu_id, obu_id, link.key_id, link.keys.downlink)
         return link
 
     def open(self, data: bytes | bytearray | memoryview, now_ns: int) -> Received:
@@ -220,15 +225,21 @@ class RsuSecurity:
              now_ns: int, *, check: bool = True) -> tuple[int, bytes]:
         """(sequence number, datagram) of a downlink message to obu_id, sent at now_ns (check:
         as in protocol.encode_body)."""
-        if msg_type.uplink:
+        return self.seal_bytes(msg_type, p.encode_body(msg_type, body, check=check), obu_id,
+                               now_ns)
+
+    def seal_bytes(self, msg_type: p.MsgType, body_bytes: bytes, obu_id: str, now_ns: int
+                   ) -> tuple[int, bytes]:
+        """seal() of an already encoded body (protocol.instruction_bytes: the radio's hot
+        path)."""
+        if msg_type not in _DOWNLINK:
             raise ValueError(f"the RSU does not send {msg_type.name}")
         link = self._link(obu_id)
         if link is None:
             raise KeyError(f"no key for OBU {obu_id!r}")
         seq = link.take_seq(now_ns)
-        return seq, p.seal(msg_type, body, sender_id=self.rsu_id, recipient_id=obu_id,
-                           key_id=link.key_id, seq=seq, t_ns=now_ns, key=link.keys.downlink,
-                           check=check)
+        assert link.sealer is not None
+        return seq, link.sealer.pack(msg_type, body_bytes, seq, now_ns)
 
 
 class ObuSecurity:
