@@ -63,6 +63,7 @@ from services.guidance.core import Geometry, Part, VehicleState
 from services.rsu_gateway.binding import BindingConfig, ObuReport
 from services.rsu_gateway.protocol import ObuStatus
 from sim.arm import ArmSim
+from sim.compare import saving
 from sim.runner import ArmResult, PreparedRun, open_arm, run_arm, summarise_arm
 
 __all__ = ["CAMERA_RATE_HZ", "CameraArmResult", "main", "run_camera_arm"]
@@ -474,7 +475,7 @@ def format_decomposition(d: Mapping[str, Any]) -> str:
 
 
 def _saving(base: Mapping[str, Any], arm: Mapping[str, Any], key: str = "fuel_g") -> float:
-    return 1.0 - arm[key] / base[key] if base[key] > 0 else math.nan
+    return saving(base[key], arm[key])
 
 
 def run_seed(cfg: Config, seed: int, camera_rate_hz: float,

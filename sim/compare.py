@@ -16,9 +16,15 @@ from rampguide.config import Config
 from sim.runner import ArmResult, run_pair
 
 
+def saving(base_fuel_g: float, guided_fuel_g: float) -> float:
+    """Equation 7: 1 - fuel_guided / fuel_baseline, over the same vehicle set (nan when the
+    baseline burned nothing)."""
+    return 1.0 - guided_fuel_g / base_fuel_g if base_fuel_g > 0 else float("nan")
+
+
 def fuel_saving(base: ArmResult, guided: ArmResult) -> float:
-    """Equation 7: 1 - fuel_guided / fuel_baseline, over the same vehicle set."""
-    return 1.0 - guided.fuel_g / base.fuel_g if base.fuel_g > 0 else float("nan")
+    """Equation 7 of two arms of one seed."""
+    return saving(base.fuel_g, guided.fuel_g)
 
 
 def _pair_task(args: tuple[Any, Config, int, str]) -> tuple[Any, int, dict[str, Any],
@@ -88,7 +94,10 @@ def _q(xs: Iterable[float], q: float) -> float:
 def summarise(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, Any]:
     """The comparison over seeds. Fuel per vehicle is over the vehicle set of each seed; travel
     times and time losses are means over seeds of the per-seed means."""
-    savings = [1.0 - g["fuel_g"] / b["fuel_g"] for b, g in pairs if b["fuel_g"] > 0]
+    def savings_of(key: str) -> list[float]:
+        return [saving(b[key], g[key]) for b, g in pairs if b[key] > 0]
+
+    savings = savings_of("fuel_g")
 
     def mean(arm: int, key: str) -> float:
         vals = [p[arm][key] for p in pairs if p[arm][key] == p[arm][key]]
@@ -101,10 +110,8 @@ def summarise(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[st
     def total(arm: int, key: str) -> int:
         return int(sum(p[arm][key] for p in pairs))
 
-    ramp_savings = [1.0 - g["fuel_g_ramp"] / b["fuel_g_ramp"] for b, g in pairs
-                    if b["fuel_g_ramp"] > 0]
-    main_savings = [1.0 - g["fuel_g_main"] / b["fuel_g_main"] for b, g in pairs
-                    if b["fuel_g_main"] > 0]
+    ramp_savings = savings_of("fuel_g_ramp")
+    main_savings = savings_of("fuel_g_main")
     out: dict[str, Any] = {
         "runs": len(pairs),
         "ramp_fuel_saving_median": _q(ramp_savings, 50),
@@ -115,8 +122,8 @@ def summarise(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[st
         "fuel_saving_p25": _q(savings, 25),
         "fuel_saving_p75": _q(savings, 75),
         "fuel_saving_mean": float(np.mean(savings)) if savings else float("nan"),
-        "fuel_saving_pooled": 1.0 - sum(g["fuel_g"] for _, g in pairs)
-        / max(sum(b["fuel_g"] for b, _ in pairs), 1e-9),
+        "fuel_saving_pooled": saving(sum(b["fuel_g"] for b, _ in pairs),
+                                     sum(g["fuel_g"] for _, g in pairs)),
         "baseline_fuel_g_per_veh": per_veh(0),
         "guided_fuel_g_per_veh": per_veh(1),
     }

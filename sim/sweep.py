@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from rampguide.config import Config, ConfigError
-from sim.compare import run_pairs, summarise
+from sim.compare import run_pairs, saving, summarise
 
 
 @dataclasses.dataclass(frozen=True)
@@ -296,12 +296,10 @@ def kept_rows(sweep: Sweep, done: dict[tuple[str, int], tuple[dict[str, Any], di
             got = [done[(point_key(series, sweep.axis_key, value), s)] for s in seeds]
 
             def pooled(pairs: list[tuple[dict[str, Any], dict[str, Any]]], what: str) -> float:
-                base = sum(b[what] for b, _ in pairs)
-                return 1.0 - sum(g[what] for _, g in pairs) / base if base > 0 else math.nan
+                return saving(sum(b[what] for b, _ in pairs), sum(g[what] for _, g in pairs))
 
             def per_seed(pairs: list[tuple[dict[str, Any], dict[str, Any]]]) -> list[float]:
-                return [1.0 - g["fuel_g"] / b["fuel_g"] if b["fuel_g"] > 0 else math.nan
-                        for b, g in pairs]
+                return [saving(b["fuel_g"], g["fuel_g"]) for b, g in pairs]
 
             mine, theirs = per_seed(got), per_seed(ref)
             diff = [a - b for a, b in zip(mine, theirs, strict=True)]

@@ -113,6 +113,33 @@ def test_register_advise_ack_withdraw_and_expire(store_dir, closing):
     assert rsu.counters.rejects == {} and cli.counters.rejects == {}
 
 
+def test_advice_beyond_the_protocols_limits_arrives_clipped_and_counted(store_dir, closing):
+    # The radio's hot path builds the datagram without the body's Struct and its checks: it
+    # must clip what the protocol cannot carry itself, and the OBU must accept the result.
+    rsu = RsuRadio(keys.load_store(store_dir), config=FAST)
+    closing(rsu)
+    cli = ObuClient(_key(store_dir), rsu.address, config=ObuConfig(heartbeat_s=0.1))
+    closing(cli)
+    cli.register()
+    assert _pump([rsu, cli], lambda: "obu-1" in rsu.obus and cli.last_heard_ns is not None)
+    now = time.time_ns()
+    wild = ObuInstruction(t_ns=now, vehicle_id="r.9", obu_id="r.9", speed_mps=500.0,
+                          accel_mps2=-40.0, reason="\U0001d11e" * 200,
+                          valid_until_ns=now + 2 * S)
+    rep = rsu.send([wild], {"r.9": "obu-1"}, {"r.9": -5.0})
+    assert rep.sent == 1 and rsu.counters.clipped == 1
+    assert _pump([rsu, cli], lambda: cli.advice().fresh)
+    view = cli.advice()
+    assert view.speed_mps < 500.0 and -40.0 < view.accel_mps2 < 0.0
+    assert view.distance_to_merge_m is None  # a negative distance is unknown, not wrong
+    assert 0 < len(view.reason.encode()) <= p.MAX_REASON_BYTES
+    assert cli.counters.rejects == {}
+    # and a re-registering OBU gets the same advice again, built from what was sent
+    again = rsu.obus["obu-1"].last_advice()
+    assert again is not None and again.speed_mps == view.speed_mps
+    assert again.reason == view.reason
+
+
 def test_vehicle_binding_is_the_callers(store_dir, closing):
     rsu = RsuRadio(keys.load_store(store_dir), config=FAST)
     closing(rsu)

@@ -344,47 +344,42 @@ class RsuRadio:
         # so the sender-side re-check of protocol.encode_body is skipped: it would cost a third
         # of a datagram's time, and the OBU checks everything anyway.
         seq, data = self.security.seal(mtype, body, entry.obu_id, now_ns, check=False)
+        if not self._put(entry, seq, data, body if isinstance(body, p.NoAdvice) else None,
+                         retries):
+            return False
+        entry.last_body, entry.last_fields = body, None
+        return True
+
+    def _put(self, entry: ObuEntry, seq: int, data: bytes, withdrawal: p.NoAdvice | None,
+             retries: int) -> bool:
+        """Send one sealed datagram and await its acknowledgement (False: it was lost)."""
         try:
             self.sock.sendto(data, entry.addr)
         except OSError:
             # a full send buffer (non-blocking) or an unreachable address: the datagram is lost
             self.counters.send_errors += 1
             return False
-        entry.last_seq, entry.last_body, entry.last_fields = seq, body, None
+        entry.last_seq = seq
         key = (entry.obu_id, seq)
         sent_ns = self.timer()
-        self._pending[key] = _Pending(sent_ns, body if isinstance(body, p.NoAdvice) else None,
-                                      retries)
+        self._pending[key] = _Pending(sent_ns, withdrawal, retries)
         self._deadlines.append((sent_ns + self._ack_timeout_ns, key))
         return True
 
-    def _body(self, inst: ObuInstruction, obu_id: str, distance_m: float | None, now_ns: int
-              ) -> tuple[p.MsgType, p.Instruction | p.NoAdvice]:
-        """The datagram body of an instruction, every field within the protocol's limits (the
-        caller has checked the vehicle id's length; obu_id is an OBU of the table, whose id
-        its authenticated registration proved valid)."""
-        issued_ns = min(inst.t_ns or now_ns, p.I64_MAX)
-        reason = p.clip_utf8(inst.reason, p.MAX_REASON_BYTES)
-        if inst.withdraw:
-            return p.MsgType.NO_ADVICE, p.NoAdvice(obu_id=obu_id, vehicle_id=inst.vehicle_id,
-                                                   reason=reason, issued_ns=issued_ns)
-        speed_mps = min(inst.speed_mps, _SPEED_MAX_MPS)
-        accel_mps2 = max(-_ACCEL_MAX_MPS2, min(_ACCEL_MAX_MPS2, inst.accel_mps2))
-        if speed_mps != inst.speed_mps or accel_mps2 != inst.accel_mps2:
-            self.counters.clipped += 1
-        if distance_m is not None and not 0.0 <= distance_m <= 1e9:
-            distance_m = None  # unknown rather than wrong
-        return p.MsgType.INSTRUCTION, p.Instruction(
-            vehicle_id=inst.vehicle_id, obu_id=obu_id, speed_mps=speed_mps,
-            accel_mps2=accel_mps2, reason=reason,
-            valid_until_ns=min(inst.valid_until_ns, p.I64_MAX), issued_ns=issued_ns,
-            distance_to_merge_m=distance_m)
+    @staticmethod
+    def _withdrawal(inst: ObuInstruction, obu_id: str, now_ns: int) -> p.NoAdvice:
+        """The body of a withdrawal, every field within the protocol's limits (the caller has
+        checked the vehicle id's length; obu_id is an OBU of the table, whose id its
+        authenticated registration proved valid)."""
+        return p.NoAdvice(obu_id=obu_id, vehicle_id=inst.vehicle_id,
+                          reason=p.clip_utf8(inst.reason, p.MAX_REASON_BYTES),
+                          issued_ns=min(inst.t_ns or now_ns, p.I64_MAX))
 
     def _send_instruction(self, inst: ObuInstruction, entry: ObuEntry,
                           distance_m: float | None, now_ns: int) -> bool:
-        """_transmit(*_body(inst)) for advice, without building the body's Struct: the fields
-        are clipped as _body clips them and encoded by protocol.instruction_bytes (the same
-        bytes, tests/test_obu_protocol.py). The hot path of a cycle's send()."""
+        """Seal and send advice, every field clipped to the protocol's limits, encoded by
+        protocol.instruction_bytes without building the body's Struct (the same bytes,
+        tests/test_obu_protocol.py): the hot path of a cycle's send()."""
         speed_mps = min(inst.speed_mps, _SPEED_MAX_MPS)
         accel_mps2 = max(-_ACCEL_MAX_MPS2, min(_ACCEL_MAX_MPS2, inst.accel_mps2))
         if speed_mps != inst.speed_mps or accel_mps2 != inst.accel_mps2:
@@ -399,16 +394,9 @@ class RsuRadio:
                   distance_m)
         seq, data = self.security.seal_bytes(p.MsgType.INSTRUCTION, p.instruction_bytes(*fields),
                                              entry.obu_id, now_ns)
-        try:
-            self.sock.sendto(data, entry.addr)
-        except OSError:
-            self.counters.send_errors += 1
+        if not self._put(entry, seq, data, None, 0):
             return False
-        entry.last_seq, entry.last_body, entry.last_fields = seq, None, fields
-        key = (entry.obu_id, seq)
-        sent_ns = self.timer()
-        self._pending[key] = _Pending(sent_ns, None, 0)
-        self._deadlines.append((sent_ns + self._ack_timeout_ns, key))
+        entry.last_body, entry.last_fields = None, fields
         return True
 
     def send(self, instructions: Iterable[ObuInstruction], obu_of: Mapping[str, str],
@@ -441,8 +429,8 @@ class RsuRadio:
             distance_m = distance_to_merge_m.get(inst.vehicle_id) if distance_to_merge_m \
                 else None
             if inst.withdraw:
-                mtype, body = self._body(inst, obu_id, distance_m, now_ns)
-                ok = self._transmit(entry, mtype, body, now_ns, retries=0)
+                ok = self._transmit(entry, p.MsgType.NO_ADVICE,
+                                    self._withdrawal(inst, obu_id, now_ns), now_ns, retries=0)
             else:
                 ok = self._send_instruction(inst, entry, distance_m, now_ns)
             if ok:
