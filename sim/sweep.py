@@ -127,7 +127,11 @@ PRESETS: dict[str, Sweep] = {
                                "sim.perception.denoise": mode})
                 for label, mode in (("stream (live service)", "stream"),
                                     ("kalman_rts", "kalman_rts"), ("robust", "robust"),
-                                    ("no denoising", "none"), ("paper wavelet", "paper"))),
+                                    ("no denoising", "none"), ("paper wavelet", "paper")))
+        + (Series("stream, 10 Hz camera", {"sim.perception.pos_noise_m": 0.5,
+                                           "sim.perception.outlier_rate": 0.02,
+                                           "sim.perception.denoise": "stream",
+                                           "sim.perception.rate_hz": 10.0}),),
         fixed={"sim.mainline_vph": 2000.0},
         paper={},
     ),
