@@ -143,6 +143,20 @@ def _rts_step(nd: _N, nxt: _N, ms, ps):
     return m_out, p_out
 
 
+def _correct(mp, pp, innov: float, s: float, huber: float):
+    """The measurement update of a predicted (mean, cov) by a position innovation of variance
+    s. With huber > 0 an innovation beyond huber sigmas moves the state only as far as one of
+    huber sigmas would (its measurement variance is inflated to make it so)."""
+    i2 = innov * innov
+    if huber > 0 and i2 > huber * huber * s:
+        s = i2 / (huber * huber)
+    k0, k1, k2 = pp[0] / s, pp[1] / s, pp[2] / s
+    mf = (mp[0] + k0 * innov, mp[1] + k1 * innov, mp[2] + k2 * innov)
+    pf = (pp[0] - k0 * pp[0], pp[1] - k0 * pp[1], pp[2] - k0 * pp[2],
+          pp[3] - k1 * pp[1], pp[4] - k1 * pp[2], pp[5] - k2 * pp[2])
+    return mf, pf
+
+
 def _std(p) -> tuple[float, float, float]:
     return (math.sqrt(max(p[0], 0.0)), math.sqrt(max(p[3], 0.0)), math.sqrt(max(p[5], 0.0)))
 
@@ -211,8 +225,7 @@ class StreamSmoother:
         mp, pp = _predict(prev.mf, prev.pf, dt, self.q)
         s = pp[0] + self.r
         innov = z - mp[0]
-        i2 = innov * innov
-        if i2 > self.gate * s:
+        if innov * innov > self.gate * s:
             self.counters.rejected += 1
             self._rejected.append((t, z))
             if len(self._rejected) >= self.reinit_after:
@@ -227,14 +240,7 @@ class StreamSmoother:
             nodes.append(_N(t, dt, self.seg, False, mp, pp, mp, pp))
             return
         self._rejected = []
-        if self.huber > 0 and i2 > self.huber * self.huber * s:
-            # Huber: an innovation beyond huber sigmas moves the state as far as one of
-            # huber sigmas would (its measurement variance is inflated to make it so).
-            s = i2 / (self.huber * self.huber)
-        k0, k1, k2 = pp[0] / s, pp[1] / s, pp[2] / s
-        mf = (mp[0] + k0 * innov, mp[1] + k1 * innov, mp[2] + k2 * innov)
-        pf = (pp[0] - k0 * pp[0], pp[1] - k0 * pp[1], pp[2] - k0 * pp[2],
-              pp[3] - k1 * pp[1], pp[4] - k1 * pp[2], pp[5] - k2 * pp[2])
+        mf, pf = _correct(mp, pp, innov, s, self.huber)
         nodes.append(_N(t, dt, self.seg, True, mf, pf, mp, pp))
 
     # ---------------------------------------------------------------- public
@@ -289,12 +295,7 @@ class StreamSmoother:
             s = p[0] + r
             innov = float(x_obs) - m[0]
             if innov * innov <= self.gate * s:
-                if self.huber > 0 and innov * innov > self.huber * self.huber * s:
-                    s = innov * innov / (self.huber * self.huber)
-                k0, k1, k2 = p[0] / s, p[1] / s, p[2] / s
-                m = (m[0] + k0 * innov, m[1] + k1 * innov, m[2] + k2 * innov)
-                p = (p[0] - k0 * p[0], p[1] - k0 * p[1], p[2] - k0 * p[2],
-                     p[3] - k1 * p[1], p[4] - k1 * p[2], p[5] - k2 * p[2])
+                m, p = _correct(m, p, innov, s, self.huber)
         m, p = _predict(m, p, max(0.0, float(t_s) - t), self.q)
         return m, _std(p)
 
