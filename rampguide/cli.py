@@ -76,7 +76,7 @@ def _json_safe(d: dict[str, Any]) -> dict[str, Any]:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from sim.compare import workers_default
-    from sim.sweep import PRESETS, REFERENCE, Series, Sweep, _load_done, kept_rows, run_sweep
+    from sim.sweep import PRESETS, REFERENCE, Series, Sweep, run_sweep
 
     cfg = _load(args)
     if args.preset in PRESETS:
@@ -104,16 +104,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             raise ConfigError(f"--values {args.values!r}: expected numbers separated by "
                               "commas") from None
     out = args.out or Path("out") / "sweeps" / sweep.name
-    rows = run_sweep(cfg, sweep, args.seeds, out, args.workers or workers_default(), values,
-                     first_seed=args.first_seed)
+    rows, kept = run_sweep(cfg, sweep, args.seeds, out, args.workers or workers_default(),
+                           values, first_seed=args.first_seed)
     for r in rows:
         print(f"{r['series']:>18} {sweep.axis_key}={r['value']:<8g} fuel saving median "
               f"{100 * r['fuel_saving_median']:+6.1f}% (IQR {100 * r['fuel_saving_p25']:+.1f} "
               f".. {100 * r['fuel_saving_p75']:+.1f}), collisions guided "
               f"{r['collisions_guided']}")
-    first = args.first_seed
-    for k in kept_rows(sweep, _load_done(out / "runs.jsonl"), range(first, first + args.seeds),
-                       values if values is not None else sweep.values):
+    for k in kept:
         print(f"{k['series']:>18} {sweep.axis_key}={k['value']:<8g} keeps "
               f"{100 * k['kept_fleet_pooled']:.0f} % of the {REFERENCE} fleet saving (pooled), "
               f"{100 * k['kept_ramp_pooled']:.0f} % of the ramp vehicles'; per seed "

@@ -15,7 +15,7 @@ import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from rampguide.config import Config, ConfigError
 from sim.compare import run_pairs, saving, summarise
@@ -199,16 +199,20 @@ def _load_done(path: Path) -> dict[tuple[str, int], tuple[dict[str, Any], dict[s
     return done
 
 
+class SweepResult(NamedTuple):
+    rows: list[dict[str, Any]]  # one summary per (series, value)
+    kept: list[dict[str, Any]]  # kept_rows: the share of the ground truth's saving kept
+
+
 def run_sweep(cfg: Config, sweep: Sweep, seeds: int, out_dir: Path, workers: int,
               values: Sequence[float] | None = None, progress: bool = True,
-              first_seed: int = 1) -> list[dict[str, Any]]:
+              first_seed: int = 1) -> SweepResult:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "config.toml").write_text(cfg.to_toml())
     store = out_dir / "runs.jsonl"
     done = _load_done(store)
     values = tuple(values) if values is not None else sweep.values
     base_cfg = cfg.with_overrides(sweep.fixed) if sweep.fixed else cfg
-    point_cfg: dict[str, Config] = {}
     tasks = []
     for series in sweep.series:
         for value in values:
@@ -217,7 +221,6 @@ def run_sweep(cfg: Config, sweep: Sweep, seeds: int, out_dir: Path, workers: int
                 pc = base_cfg.with_overrides({**series.overrides, sweep.axis_key: value})
             except ConfigError as err:
                 raise ConfigError(f"sweep '{sweep.name}', point {key}: {err}") from None
-            point_cfg[key] = pc
             for seed in range(first_seed, first_seed + seeds):
                 if (key, seed) not in done:
                     tasks.append((key, pc, seed))
@@ -244,13 +247,14 @@ def run_sweep(cfg: Config, sweep: Sweep, seeds: int, out_dir: Path, workers: int
             pairs = [done[(key, s)] for s in range(first_seed, first_seed + seeds)]
             summary = summarise(pairs)
             rows.append({"series": series.label, "value": value, **summary})
-    _write_outputs(sweep, rows, done, point_cfg, out_dir, seeds, first_seed, values)
-    return rows
+    kept = kept_rows(sweep, done, range(first_seed, first_seed + seeds), values)
+    _write_outputs(sweep, rows, kept, done, out_dir, seeds, first_seed, values)
+    return SweepResult(rows, kept)
 
 
-def _write_outputs(sweep: Sweep, rows: list[dict[str, Any]],
+def _write_outputs(sweep: Sweep, rows: list[dict[str, Any]], kept: list[dict[str, Any]],
                    done: dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]],
-                   point_cfg: dict[str, Config], out_dir: Path, seeds: int, first_seed: int,
+                   out_dir: Path, seeds: int, first_seed: int,
                    values: Sequence[float]) -> None:
     with open(out_dir / "summary.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0].keys()))
@@ -272,7 +276,6 @@ def _write_outputs(sweep: Sweep, rows: list[dict[str, Any]],
                         writer.writerow(row)
     plot_sweep(sweep, rows, out_dir / "fuel_saving.png")
     table = markdown_table(sweep, rows, seeds)
-    kept = kept_rows(sweep, done, range(first_seed, first_seed + seeds), values)
     if kept:
         table += "\n" + kept_table(kept)
     (out_dir / "table.md").write_text(table)
@@ -291,40 +294,39 @@ def kept_rows(sweep: Sweep, done: dict[tuple[str, int], tuple[dict[str, Any], di
     if REFERENCE not in labels or len(labels) < 2 or len(seeds) < 2:
         return []
     ref_series = sweep.series[labels.index(REFERENCE)]
+
+    def pooled(pairs: list[tuple[dict[str, Any], dict[str, Any]]], what: str) -> float:
+        return saving(sum(b[what] for b, _ in pairs), sum(g[what] for _, g in pairs))
+
+    def per_seed(pairs: list[tuple[dict[str, Any], dict[str, Any]]]) -> list[float]:
+        return [saving(b["fuel_g"], g["fuel_g"]) for b, g in pairs]
+
+    def share(x: float, of: float) -> float:
+        return x / of if of > 0 else math.nan
+
     out = []
     for value in values:
         ref = [done[(point_key(ref_series, sweep.axis_key, value), s)] for s in seeds]
+        theirs = per_seed(ref)
+        ref_mean = sum(theirs) / len(theirs)
+        ref_fleet, ref_ramp = pooled(ref, "fuel_g"), pooled(ref, "fuel_g_ramp")
         for series in sweep.series:
             if series.label == REFERENCE:
                 continue
             got = [done[(point_key(series, sweep.axis_key, value), s)] for s in seeds]
-
-            def pooled(pairs: list[tuple[dict[str, Any], dict[str, Any]]], what: str) -> float:
-                return saving(sum(b[what] for b, _ in pairs), sum(g[what] for _, g in pairs))
-
-            def per_seed(pairs: list[tuple[dict[str, Any], dict[str, Any]]]) -> list[float]:
-                return [saving(b["fuel_g"], g["fuel_g"]) for b, g in pairs]
-
-            mine, theirs = per_seed(got), per_seed(ref)
-            diff = [a - b for a, b in zip(mine, theirs, strict=True)]
+            diff = [a - b for a, b in zip(per_seed(got), theirs, strict=True)]
             n = len(diff)
             mean_d = sum(diff) / n
             sd_d = math.sqrt(sum((d - mean_d) ** 2 for d in diff) / (n - 1))
             half = 1.96 * sd_d / math.sqrt(n)
-            ref_mean = sum(theirs) / n
-
-            def share(x: float, of: float) -> float:
-                return x / of if of > 0 else math.nan
-
+            fleet, ramp = pooled(got, "fuel_g"), pooled(got, "fuel_g_ramp")
             out.append({
                 "series": series.label, "value": value, "seeds": n,
-                "fleet_pooled": pooled(got, "fuel_g"), "ref_fleet_pooled": pooled(ref, "fuel_g"),
-                "ramp_pooled": pooled(got, "fuel_g_ramp"),
-                "ref_ramp_pooled": pooled(ref, "fuel_g_ramp"),
+                "fleet_pooled": fleet, "ref_fleet_pooled": ref_fleet,
+                "ramp_pooled": ramp, "ref_ramp_pooled": ref_ramp,
                 "mean_saving": ref_mean + mean_d, "ref_mean_saving": ref_mean,
-                "kept_fleet_pooled": share(pooled(got, "fuel_g"), pooled(ref, "fuel_g")),
-                "kept_ramp_pooled": share(pooled(got, "fuel_g_ramp"),
-                                          pooled(ref, "fuel_g_ramp")),
+                "kept_fleet_pooled": share(fleet, ref_fleet),
+                "kept_ramp_pooled": share(ramp, ref_ramp),
                 "kept_mean": share(ref_mean + mean_d, ref_mean),
                 "kept_mean_lo": share(ref_mean + mean_d - half, ref_mean),
                 "kept_mean_hi": share(ref_mean + mean_d + half, ref_mean),

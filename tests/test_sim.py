@@ -164,7 +164,7 @@ def test_sweep_writes_its_outputs_and_resumes(tmp_path):
     cfg = config.load(overrides=SHORT)
     sweep = Sweep("t", "test", "sim.ramp_vph", "ramp demand (veh/h)", (200.0, 400.0),
                   (Series("paper", {"guidance.mode": "paper"}),), paper={"paper": "x"})
-    rows = run_sweep(cfg, sweep, 2, tmp_path, workers=2, progress=False)
+    rows = run_sweep(cfg, sweep, 2, tmp_path, workers=2, progress=False).rows
     assert [r["value"] for r in rows] == [200.0, 400.0] and all(r["runs"] == 2 for r in rows)
     for name in ("runs.jsonl", "runs.csv", "summary.csv", "fuel_saving.png", "table.md",
                  "config.toml"):
@@ -174,7 +174,7 @@ def test_sweep_writes_its_outputs_and_resumes(tmp_path):
     store = tmp_path / "runs.jsonl"
     lines = store.read_text().splitlines()
     assert len(lines) == 4
-    again = run_sweep(cfg, sweep, 2, tmp_path, workers=1, progress=False)
+    again = run_sweep(cfg, sweep, 2, tmp_path, workers=1, progress=False).rows
     assert len(store.read_text().splitlines()) == 4  # nothing ran again
     assert again == rows
     # An interrupted run: one pair missing and a line cut in half.
