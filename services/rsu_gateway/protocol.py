@@ -263,6 +263,8 @@ def check_obu_id(value: str) -> str:
 
 def clip_utf8(text: str, limit_bytes: int) -> str:
     """text cut to at most limit_bytes of UTF-8, on a character boundary."""
+    if len(text) * 4 <= limit_bytes:  # at most 4 bytes a character: short text always fits
+        return text
     raw = text.encode("utf-8")
     if len(raw) <= limit_bytes:
         return text
@@ -324,19 +326,38 @@ def link_keys(master_key: bytes) -> LinkKeys:
 # The keyed HMAC state per directional key, copied per datagram instead of re-keyed (a quarter
 # less time per tag). Keys come from the key store, never from the wire, so this holds two per
 # OBU; the bound only guards against a caller that makes up keys.
-_MAC_BASES: dict[bytes, hmac.HMAC] = {}
+_MAC_BASES: dict[bytes, _MacStates] = {}
 _MAC_BASES_MAX = 65536
 
 
+_MacStates = tuple["hashlib._Hash", "hashlib._Hash"]
+
+
+def _mac_states(key: bytes) -> _MacStates:
+    """HMAC-SHA256 (RFC 2104) keyed once: the inner and outer hash states after the padded key,
+    copied per tag (hashlib's objects directly; hmac.HMAC's Python wrappers cost as much as the
+    hashing of a datagram)."""
+    block = hashlib.sha256().block_size
+    k = hashlib.sha256(key).digest() if len(key) > block else key
+    k = k.ljust(block, b"\0")
+    return hashlib.sha256(bytes(b ^ 0x36 for b in k)), hashlib.sha256(bytes(b ^ 0x5C for b in k))
+
+
+def _tag_with(states: _MacStates, signed: bytes | memoryview) -> bytes:
+    inner = states[0].copy()
+    inner.update(signed)
+    outer = states[1].copy()
+    outer.update(inner.digest())
+    return outer.digest()[:TAG_BYTES]
+
+
 def _tag(key: bytes, signed: bytes | memoryview) -> bytes:
-    base = _MAC_BASES.get(key)
-    if base is None:
+    states = _MAC_BASES.get(key)
+    if states is None:
         if len(_MAC_BASES) >= _MAC_BASES_MAX:
             _MAC_BASES.clear()
-        base = _MAC_BASES[key] = hmac.new(key, digestmod=hashlib.sha256)
-    mac = base.copy()
-    mac.update(signed)
-    return mac.digest()[:TAG_BYTES]
+        states = _MAC_BASES[key] = _mac_states(key)
+    return _tag_with(states, signed)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -450,28 +471,18 @@ class LinkSealer:
     packed and the HMAC keyed once, for a sender with many datagrams to seal per second. Its
     datagrams are byte for byte pack()'s."""
 
-    __slots__ = ("_inner", "_key_id", "_outer", "_recipient", "_sender")
+    __slots__ = ("_key_id", "_mac", "_recipient", "_sender")
 
     def __init__(self, sender_id: str, recipient_id: str, key_id: int, key: bytes) -> None:
         self._sender = _pack_id(sender_id)
         self._recipient = _pack_id(recipient_id)
         self._key_id = key_id
-        # HMAC-SHA256 (RFC 2104) on hashlib's objects directly: the hash states after the
-        # padded key, copied per datagram (hmac.HMAC's Python wrappers cost as much again).
-        block = hashlib.sha256().block_size
-        k = hashlib.sha256(key).digest() if len(key) > block else key
-        k = k.ljust(block, b"\0")
-        self._inner = hashlib.sha256(bytes(b ^ 0x36 for b in k))
-        self._outer = hashlib.sha256(bytes(b ^ 0x5C for b in k))
+        self._mac = _mac_states(key)
 
     def pack(self, msg_type: MsgType, body_bytes: bytes, seq: int, t_ns: int) -> bytes:
         signed = _signed(msg_type, body_bytes, self._sender, self._recipient, self._key_id,
                          seq, t_ns)
-        inner = self._inner.copy()
-        inner.update(signed)
-        outer = self._outer.copy()
-        outer.update(inner.digest())
-        return signed + outer.digest()[:TAG_BYTES]
+        return signed + _tag_with(self._mac, signed)
 
 
 def instruction_bytes(vehicle_id: str, obu_id: str, speed_mps: float, accel_mps2: float,

@@ -386,10 +386,8 @@ class RsuRadio:
             self.counters.clipped += 1
         if distance_m is not None and not 0.0 <= distance_m <= 1e9:
             distance_m = None  # unknown rather than wrong
-        reason = inst.reason
-        if len(reason) * 4 > p.MAX_REASON_BYTES:  # only a long text can be too many bytes
-            reason = p.clip_utf8(reason, p.MAX_REASON_BYTES)
-        fields = (inst.vehicle_id, entry.obu_id, speed_mps, accel_mps2, reason,
+        fields = (inst.vehicle_id, entry.obu_id, speed_mps, accel_mps2,
+                  p.clip_utf8(inst.reason, p.MAX_REASON_BYTES),
                   min(inst.valid_until_ns, p.I64_MAX), min(inst.t_ns or now_ns, p.I64_MAX),
                   distance_m)
         seq, data = self.security.seal_bytes(p.MsgType.INSTRUCTION, p.instruction_bytes(*fields),
