@@ -144,12 +144,15 @@ class _Link:
 
     __slots__ = ("key_id", "keys", "next_seq", "sealer", "window")
 
-    def __init__(self, key: ObuKey, window: int) -> None:
+    def __init__(self, key: ObuKey, window: int, sender_id: str, recipient_id: str, *,
+                 rsu_end: bool) -> None:
         self.key_id = key.key_id
         self.keys = p.link_keys(key.key)
         self.window = ReplayWindow(window)
         self.next_seq: int | None = None
-        self.sealer: p.LinkSealer | None = None  # the RSU end's downlink sealer
+        # what this end sends: downlink from the RSU end, uplink from the OBU end
+        self.sealer = p.LinkSealer(sender_id, recipient_id, key.key_id,
+                                   self.keys.downlink if rsu_end else self.keys.uplink)
 
     def take_seq(self, now_ns: int) -> int:
         if self.next_seq is None:
@@ -200,8 +203,8 @@ class RsuSecurity:
             key = self._store.keys.get(obu_id)
             if key is None:
                 return None
-            link = self._links[obu_id] = _Link(key, self.config.replay_window)
-            link.sealer = p.LinkSealer(self.rsu_id, obu_id, link.key_id, link.keys.downlink)
+            link = self._links[obu_id] = _Link(key, self.config.replay_window, self.rsu_id,
+                                               obu_id, rsu_end=True)
         return link
 
     def open(self, data: bytes | bytearray | memoryview, now_ns: int) -> Received:
@@ -238,7 +241,6 @@ class RsuSecurity:
         if link is None:
             raise KeyError(f"no key for OBU {obu_id!r}")
         seq = link.take_seq(now_ns)
-        assert link.sealer is not None
         return seq, link.sealer.pack(msg_type, body_bytes, seq, now_ns)
 
 
@@ -250,7 +252,8 @@ class ObuSecurity:
         self.config = config or SecurityConfig()
         self.obu_id = p.check_obu_id(key.obu_id)
         self.rsu_id = p.check_obu_id(key.rsu_id)
-        self._link = _Link(key, self.config.replay_window)
+        self._link = _Link(key, self.config.replay_window, self.obu_id, self.rsu_id,
+                           rsu_end=False)
         self._skew_ns = int(self.config.max_skew_s * 1e9)
 
     def open(self, data: bytes | bytearray | memoryview, now_ns: int) -> Received:
@@ -277,6 +280,4 @@ class ObuSecurity:
         if not msg_type.uplink:
             raise ValueError(f"an OBU does not send {msg_type.name}")
         seq = self._link.take_seq(now_ns)
-        return seq, p.seal(msg_type, body, sender_id=self.obu_id, recipient_id=self.rsu_id,
-                           key_id=self._link.key_id, seq=seq, t_ns=now_ns,
-                           key=self._link.keys.uplink)
+        return seq, self._link.sealer.pack(msg_type, p.encode_body(msg_type, body), seq, now_ns)
