@@ -185,6 +185,11 @@ class _Placed:
     station: float
 
 
+def _id(x: _Placed | None) -> str | None:
+    """The vehicle id of a placed vehicle; None for open road (a gap without that end)."""
+    return None if x is None else x.v.vehicle_id
+
+
 def _check(snapshot: Sequence[VehicleState], geo: Geometry) -> None:
     seen: set[str] = set()
     for v in snapshot:
@@ -307,7 +312,7 @@ def _slots(x_virtual: float, ego: VehicleState, lane: Sequence[_Placed],
         hi = front.station - front.v.length_m - s_lead if front is not None else math.inf
         lo = back.station + ego.length_m + s_lag if back is not None else -math.inf
         margin = p.gap_sigma_k * math.sqrt(sum(x.v.pos_sd_m ** 2 for x in ends))
-        if (front.v.vehicle_id if front is not None else None) == keep:
+        if _id(front) == keep:
             margin = -margin
         if hi - lo < margin:
             continue
@@ -424,10 +429,10 @@ def advise(snapshot: Sequence[VehicleState], geo: Geometry, p: GuidanceParams,
                 chosen[g.v.vehicle_id] = None
                 continue
             best = min(slots, key=_slot_cost)
-            kept = [sl for sl in slots if (sl.front.v.vehicle_id if sl.front else None) == prev]
+            kept = [sl for sl in slots if _id(sl.front) == prev]
             if kept and _slot_cost(kept[0]) < _slot_cost(best) + 15.0:
                 best = kept[0]
-            front_id = best.front.v.vehicle_id if best.front else None
+            front_id = _id(best.front)
             chosen[g.v.vehicle_id] = front_id
             a = _slot_accel(x_v, g.station, g.v.speed_mps, best, p, geo.r3_length_m)
             speed = min(max(g.v.speed_mps + a * p.cycle_s, 0.0), p.idm.v_max_mps)
