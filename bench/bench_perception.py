@@ -17,7 +17,9 @@ not trained on, so the detection count per frame is realistic (it sets DNN2's wo
 
 Each variant's time is the median over all frames of all repeats of the wall time of detect(),
 after a warm-up; 'assoc' adds the cosine-similarity Hungarian assignment to the previous frame
-(what the tracker does per frame). torch runs on one thread throughout.
+(what the tracker does per frame). torch runs on one thread throughout. The pipeline's image
+stabiliser (services/perception/stabilize.py: the sway estimate, OpenCV) is timed on the same
+frames and added to the default path's figure.
 """
 
 from __future__ import annotations
@@ -92,6 +94,24 @@ def time_variant(make: Callable[[], object], frames: list[np.ndarray], repeats: 
     return detect_ms, chain_ms, chain_cpu_ms, outputs
 
 
+def time_stabilizer(frames: list[np.ndarray], repeats: int) -> float:
+    """Median CPU ms of Stabilizer.shift per frame, its reference formed on the first five."""
+    from services.perception.stabilize import Stabilizer, StabilizerParams
+
+    st = Stabilizer(StabilizerParams(warmup=5))
+    for k, fr in enumerate(frames[:5]):
+        st.shift(fr, 0.04 * k)
+    ms = []
+    t = 1.0
+    for _ in range(repeats):
+        for fr in frames:
+            t += 0.04
+            c0 = time.process_time()
+            st.shift(fr, t)
+            ms.append((time.process_time() - c0) * 1e3)
+    return statistics.median(ms)
+
+
 def render(seed: int, n: int) -> list[np.ndarray]:
     from rampguide import config
     from services.perception.camera import CameraSetup
@@ -163,6 +183,11 @@ def main(argv: list[str] | None = None) -> int:
         cpu = statistics.median(cpu_ms)
         print(f"| {name} | {med:.1f} | {p90:.1f} | {1000 / med:.0f} | x{anchor_ms / med:.2f} | "
               f"{1000 / chain:.0f} | {cpu:.1f} | {1000 / cpu:.0f} | {n_det:.1f} | {diff} |")
+    st_ms = time_stabilizer(frames, args.repeats)
+    default_cpu = statistics.median(results["fp32 eager, bn folded"][2])
+    print(f"\nstabiliser (sway estimate): {st_ms:.1f} ms CPU per frame (median); the default "
+          f"path with it: {default_cpu + st_ms:.1f} ms, {1000 / (default_cpu + st_ms):.0f} "
+          "frames/s by CPU")
     print(f"\nload average while it ran: {os.getloadavg()[0]:.2f} (2 cores); wall time includes "
           "waiting for a core, CPU time does not")
     return 0

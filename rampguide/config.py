@@ -260,6 +260,9 @@ PARAM_KEYS: tuple[Key, ...] = (
     Key("perception.position_point", str,
         "the image point of a box that stands for the vehicle: 'contact' (bottom centre) or "
         "'centre' (the paper)", choices=("contact", "centre")),
+    Key("perception.stabilize", bool,
+        "undo the pole's sway before the homography: each frame's shift against the scene at "
+        "rest (services/perception/stabilize.py)"),
     Key("perception.point_offset_m", float,
         "added to the distance along the road of that point to give the front bumper, m "
         "(measured by rampguide eval tracking)", -20, 20),
@@ -524,6 +527,18 @@ def load(site_path: Path | str | None = None, params_path: Path | str | None = N
         else:
             params[key] = _PARAM_INDEX[key].parse(text, where)
     return _build(site_values, params, (str(site_path), str(params_path)))
+
+
+def with_camera(cfg: Config, camera_path: Path | str) -> Config:
+    """cfg with its site's camera replaced by another pole of the same site, described by a
+    camera file: the site file's camera.* keys alone (deploy/sites/cameras/). Every camera key
+    is required; any other key is refused."""
+    path = Path(camera_path)
+    index = {k: v for k, v in _SITE_INDEX.items() if k.startswith("camera.")}
+    values = _validate(_flatten(_read_toml(path)), index, str(path))
+    site_values = {**cfg.site_values, **values}
+    _check_camera(site_values, (str(path),))
+    return dataclasses.replace(cfg, site_values=site_values, sources=(*cfg.sources, str(path)))
 
 
 def site_keys() -> dict[str, Key]:

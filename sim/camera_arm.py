@@ -72,7 +72,7 @@ CAMERA_RATE_HZ = 10.0     # frames per simulated second (the camera itself gives
 HEARTBEAT_S = 1.0         # OBU position reports (rsu_gateway: 1 Hz heartbeats)
 MATCH_M = 5.0             # a true vehicle counts as seen when a fused one is this near
 COVERAGE_BIN_M = 30.0     # station bins of the coverage table
-COVERAGE_RANGE_M = (-180.0, 420.0)
+COVERAGE_RANGE_M = (-300.0, 420.0)
 NEAR_RANGE_M = (-90.0, 150.0)  # where the camera sees nearly every vehicle (measured)
 FORGET_EVERY = 250        # frames between dropping the renderer's cached looks of gone cars
 
@@ -246,9 +246,12 @@ class _Accuracy:
 def run_camera_arm(cfg: Config, seed: int, *, camera_rate_hz: float = CAMERA_RATE_HZ,
                    prepared: PreparedRun | None = None, weights: str | None = None,
                    effects: Any = None,
-                   trace: dict[str, list[tuple[Any, ...]]] | None = None) -> CameraArmResult:
+                   trace: dict[str, list[tuple[Any, ...]]] | None = None,
+                   extra_cameras: Sequence[Config] = ()) -> CameraArmResult:
     """One camera-fed guided arm of one seed (see the module doc). `trace` as in
-    sim.runner.run_arm."""
+    sim.runner.run_arm. extra_cameras: configurations of further poles of the site
+    (rampguide.config.with_camera), each rendered and run through a pipeline of its own; the
+    fusion stage joins all cameras' tracks."""
     import torch
 
     from services.denoise.fusion import Fusion
@@ -263,10 +266,19 @@ def run_camera_arm(cfg: Config, seed: int, *, camera_rate_hz: float = CAMERA_RAT
     torch.set_num_threads(1)
     wall0, cpu0 = time.perf_counter(), time.process_time()
     p = cfg.params
-    setup, fit, pipe = build_pipeline(cfg, weights)
-    renderer = Renderer(setup.camera, RoadScene.from_site(cfg.site),
-                        effects=effects if effects is not None else Effects(), seed=seed,
-                        frame_rate_hz=camera_rate_hz)
+    scene = RoadScene.from_site(cfg.site)
+    cams = []
+    for k, c in enumerate((cfg, *extra_cameras)):
+        setup, fit, pipe = build_pipeline(c, weights)
+        # the site camera's renderer keeps the seed it always had; further poles their own
+        renderer = Renderer(setup.camera, scene,
+                            effects=effects if effects is not None else Effects(),
+                            seed=seed if k == 0 else seed * 1000 + k, frame_rate_hz=camera_rate_hz)
+        cams.append((setup, fit, pipe, renderer))
+    ids = [setup.camera_id for setup, *_ in cams]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"camera ids must differ: {ids}")
+    setup, fit, pipe, _ = cams[0]
     node = GuidanceNode(cfg)
     cycle_s = node.params.cycle_s
     obus = _Obus()
@@ -291,21 +303,24 @@ def run_camera_arm(cfg: Config, seed: int, *, camera_rate_hz: float = CAMERA_RAT
             while (frame_k + 1) / camera_rate_hz <= t + 1e-9:
                 frame_k += 1
                 tk = frame_k / camera_rate_hz
-                c0 = time.process_time()
-                frame = renderer.render(feed.states_at(tk), tk)
-                c1 = time.process_time()
-                try:
-                    res = pipe.process(frame.image, _ns(tk), frame_k)
-                except (TrackerInputError, ValueError):
-                    pipe.counters.bad_frames += 1
-                    continue
-                c2 = time.process_time()
-                render_cpu.append(c1 - c0)
-                pipe_cpu.append(c2 - c1)
-                fusion.on_tracks(res.tracks)
-                back_cpu += time.process_time() - c2
+                states = feed.states_at(tk)
+                for _setup, _fit, cpipe, renderer in cams:
+                    c0 = time.process_time()
+                    frame = renderer.render(states, tk)
+                    c1 = time.process_time()
+                    try:
+                        res = cpipe.process(frame.image, _ns(tk), frame_k)
+                    except (TrackerInputError, ValueError):
+                        cpipe.counters.bad_frames += 1
+                        continue
+                    c2 = time.process_time()
+                    render_cpu.append(c1 - c0)
+                    pipe_cpu.append(c2 - c1)
+                    fusion.on_tracks(res.tracks)
+                    back_cpu += time.process_time() - c2
                 if frame_k % FORGET_EVERY == 0:
-                    renderer.forget(sim.results)
+                    for *_, renderer in cams:
+                        renderer.forget(sim.results)
             c0 = time.process_time()
             t_ns = _ns(t)
             truth = sim.snapshot()
@@ -340,12 +355,20 @@ def run_camera_arm(cfg: Config, seed: int, *, camera_rate_hz: float = CAMERA_RAT
         arm = summarise_arm(sim, cfg, seed, True)
         fc = dataclasses.asdict(fusion.counters)
         bc = binder.counters
-        pc = dataclasses.asdict(pipe.counters)
+        per_camera = [{"camera_id": cs.camera_id, "calibration_rms_px": float(cf.rms_px),
+                       **dataclasses.asdict(cp.counters),
+                       "stabilizer": (dataclasses.asdict(cp.stabilizer.counters)
+                                      if cp.stabilizer is not None else None)}
+                      for cs, cf, cp, _ in cams]
+        pc = {k: sum(c[k] for c in per_camera)
+              for k in dataclasses.asdict(pipe.counters)}
     frames = len(render_cpu)
     starts = sorted(first_advice_station.values())
     perception = {
         "camera_rate_hz": camera_rate_hz,
         "camera_id": setup.camera_id,
+        "camera_ids": ids,
+        "cameras": per_camera,
         "calibration_rms_px": float(fit.rms_px),
         "frames": pc["frames"],
         "bad_frames": pc["bad_frames"],
@@ -479,7 +502,8 @@ def _saving(base: Mapping[str, Any], arm: Mapping[str, Any], key: str = "fuel_g"
 
 
 def run_seed(cfg: Config, seed: int, camera_rate_hz: float,
-             weights: str | None = None) -> dict[str, Any]:
+             weights: str | None = None,
+             extra_cameras: Sequence[Config] = ()) -> dict[str, Any]:
     """Baseline, ground-truth guided and camera-fed guided arm of one seed, same demand."""
     with tempfile.TemporaryDirectory(prefix="rampguide-camarm-") as tmp:
         prep = PreparedRun(cfg, seed, Path(tmp))
@@ -488,7 +512,7 @@ def run_seed(cfg: Config, seed: int, camera_rate_hz: float,
         truth = run_arm(cfg, seed, True, prepared=prep)
         t1 = time.perf_counter()
         cam = run_camera_arm(cfg, seed, camera_rate_hz=camera_rate_hz, prepared=prep,
-                             weights=weights)
+                             weights=weights, extra_cameras=extra_cameras)
         t2 = time.perf_counter()
     b, g, c = base.as_dict(), truth.as_dict(), cam.as_dict()
     return {"seed": seed, "baseline": b, "truth": g, "camera": c,
@@ -554,6 +578,11 @@ def _pct(x: float) -> str:
     return "n/a" if x != x else f"{x:+.1%}"
 
 
+def _cameras_text(rows: Sequence[Mapping[str, Any]]) -> str:
+    ids = (rows[0]["camera"]["perception"].get("camera_ids") if rows else None) or ["?"]
+    return ("camera " if len(ids) == 1 else "cameras ") + ", ".join(ids)
+
+
 def format_table(cfg: Config, rows: Sequence[Mapping[str, Any]], s: Mapping[str, Any],
                  camera_rate_hz: float) -> str:
     p = cfg.params
@@ -562,7 +591,8 @@ def format_table(cfg: Config, rows: Sequence[Mapping[str, Any]], s: Mapping[str,
         f"'{p['guidance.mode']}'; mainline {p['sim.mainline_vph']:g} veh/h/lane, ramp "
         f"{p['sim.ramp_vph']:g} veh/h, penetration {p['sim.penetration']:.0%}; window "
         f"{p['sim.window_s']:g} s after {p['sim.warmup_s']:g} s warm-up (drain at most "
-        f"{p['sim.drain_max_s']:g} s); camera {camera_rate_hz:g} frames/s; "
+        f"{p['sim.drain_max_s']:g} s); {_cameras_text(rows)} at {camera_rate_hz:g} "
+        f"frames/s; "
         f"{len(rows)} seeds. Fuel saving: equation 7 against the baseline of the same seed.",
         "",
         "| seed | fleet saving, truth | fleet saving, camera | ramp saving, truth | "
@@ -631,6 +661,44 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
+def _seed_job(job: tuple[Config, int, float, str | None, Sequence[Config]]) -> dict[str, Any]:
+    cfg, seed, camera_hz, weights, extra = job
+    return run_seed(cfg, seed, camera_hz, weights, extra)
+
+
+def _run_seeds(cfg: Config, seeds: Sequence[int], camera_hz: float, weights: str | None,
+               extra: Sequence[Config], jobs: int, max_wall_min: float | None, t0: float):
+    """The seeds' rows as each finishes: in this process one after the other, or in a pool of
+    jobs processes; with max_wall_min no seed starts after that much wall time."""
+    def in_budget(done: int) -> bool:
+        if max_wall_min is None or done == 0 or time.perf_counter() - t0 <= 60.0 * max_wall_min:
+            return True
+        print(f"wall-time budget of {max_wall_min:g} min spent: stopping after {done} seeds",
+              file=sys.stderr)
+        return False
+
+    if jobs == 1:
+        for k, seed in enumerate(seeds):
+            if not in_budget(k):
+                return
+            yield run_seed(cfg, seed, camera_hz, weights, extra)
+        return
+    import multiprocessing
+
+    work = [(cfg, seed, camera_hz, weights, extra) for seed in seeds]
+    with multiprocessing.get_context("spawn").Pool(jobs) as pool:
+        pending = [pool.apply_async(_seed_job, (w,)) for w in work[:jobs]]
+        nxt = jobs
+        done = 0
+        while pending:
+            res = pending.pop(0)
+            yield res.get()
+            done += 1
+            if nxt < len(work) and in_budget(done):
+                pending.append(pool.apply_async(_seed_job, (work[nxt],)))
+                nxt += 1
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="rampguide sim camera",
                                  description=__doc__.splitlines()[0])
@@ -656,18 +724,29 @@ def main(argv: list[str] | None = None) -> int:
                     metavar=("FROM", "TO"),
                     help=f"--decompose: the stations seen (default {VIEW_M[0]:g} {VIEW_M[1]:g}, "
                          "the site camera's)")
+    ap.add_argument("--extra-camera", dest="extra_cameras", action="append", default=[],
+                    type=Path, metavar="FILE",
+                    help="a further pole of the site: a camera file (deploy/sites/cameras/), "
+                         "rendered and run through a pipeline of its own (repeatable)")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="seeds run side by side in this many processes (default 1)")
     ap.add_argument("--out", type=Path, default=Path("out/camera-arm"))
     args = ap.parse_args(argv)
-    if args.seeds < 1 or not args.camera_hz > 0:
-        print("error: --seeds must be >= 1 and --camera-hz > 0", file=sys.stderr)
+    if args.seeds < 1 or not args.camera_hz > 0 or args.jobs < 1:
+        print("error: --seeds and --jobs must be >= 1 and --camera-hz > 0", file=sys.stderr)
         return 2
     overrides = [f"sim.ramp_vph={args.ramp_vph}"]
     if args.mainline_vph is not None:
         overrides.append(f"sim.mainline_vph={args.mainline_vph}")
     try:
         cfg = config.load(overrides=overrides + list(args.overrides))
+        extra = [config.with_camera(cfg, f) for f in args.extra_cameras]
     except (OSError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    ids = [cfg.site_values["camera.id"], *(c.site_values["camera.id"] for c in extra)]
+    if len(set(ids)) != len(ids):
+        print(f"error: camera ids must differ: {ids}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
@@ -683,13 +762,9 @@ def main(argv: list[str] | None = None) -> int:
     runs.write_text("")
     rows = []
     t0 = time.perf_counter()
-    for seed in seeds:
-        if (args.max_wall_min is not None and rows
-                and time.perf_counter() - t0 > 60.0 * args.max_wall_min):
-            print(f"wall-time budget of {args.max_wall_min:g} min spent: stopping after "
-                  f"{len(rows)} seeds", file=sys.stderr)
-            break
-        row = run_seed(cfg, seed, args.camera_hz, args.weights)
+    for row in _run_seeds(cfg, seeds, args.camera_hz, args.weights, extra, args.jobs,
+                          args.max_wall_min, t0):
+        seed = row["seed"]
         rows.append(row)
         with runs.open("a") as fh:
             fh.write(json.dumps(_jsonable(row)) + "\n")
@@ -699,10 +774,13 @@ def main(argv: list[str] | None = None) -> int:
               f"{_pct(row['ramp_saving_camera'])}); {pc['frames']} frames, camera arm "
               f"{row['wall_s_camera_arm']:.0f} s wall; total {time.perf_counter() - t0:.0f} s",
               file=sys.stderr, flush=True)
+    rows.sort(key=lambda r: r["seed"])
     s = summarise(rows)
     table = format_table(cfg, rows, s, args.camera_hz)
     (args.out / "summary.json").write_text(json.dumps(_jsonable(
         {"settings": {"camera_hz": args.camera_hz, "overrides": overrides + args.overrides,
+                      "cameras": ids, "extra_camera_files": [str(f) for f in
+                                                             args.extra_cameras],
                       "guidance_mode": cfg.params["guidance.mode"],
                       "warmup_s": cfg.params["sim.warmup_s"],
                       "window_s": cfg.params["sim.window_s"],

@@ -88,3 +88,25 @@ def test_no_collisions(runs):
     assert base.collisions == 0
     assert cam.collisions == 0
     assert cam.teleports == 0
+
+
+def test_a_second_pole_upstream_sees_what_the_site_camera_cannot(tmp_path):
+    """With deploy/sites/cameras/cam2.toml beside the site camera, both cameras' tracks reach
+    fusion, and vehicles 120-180 m upstream of the gore (out of the site camera's view) are
+    seen."""
+    cfg = config.load(overrides=["sim.warmup_s=20", "sim.window_s=20", "sim.drain_max_s=10"])
+    cam2 = config.with_camera(cfg, config.ROOT / "deploy" / "sites" / "cameras" / "cam2.toml")
+    prep = PreparedRun(cfg, SEED, tmp_path)
+    two = run_camera_arm(cfg, SEED, camera_rate_hz=RATE_HZ, prepared=prep,
+                         extra_cameras=[cam2]).perception
+    assert two["camera_ids"] == ["cam1", "cam2"]
+    assert [c["camera_id"] for c in two["cameras"]] == ["cam1", "cam2"]
+    for c in two["cameras"]:
+        assert c["frames"] > 100 and c["tracks"] > 100 and c["bad_frames"] == 0, c
+        assert c["stabilizer"]["registered"] > 0.9 * c["frames"], c
+    assert two["frames"] == sum(c["frames"] for c in two["cameras"])
+    upstream = [b for b in two["recall_by_station"]
+                if -180.0 <= b["from_m"] and b["to_m"] <= -120.0 and b["true"]]
+    assert upstream and all(b["recall"] >= 0.6 for b in upstream), upstream
+    with pytest.raises(ValueError, match="camera ids must differ"):
+        run_camera_arm(cfg, SEED, camera_rate_hz=RATE_HZ, prepared=prep, extra_cameras=[cfg])

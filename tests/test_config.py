@@ -55,6 +55,35 @@ def test_missing_key_rejected(tmp_path):
         config.load(bad)
 
 
+CAM2 = config.ROOT / "deploy" / "sites" / "cameras" / "cam2.toml"
+
+
+def test_a_camera_file_replaces_the_site_camera_and_nothing_else():
+    base = config.load()
+    cfg = config.with_camera(base, CAM2)
+    assert cfg.site_values["camera.id"] == "cam2" and base.site_values["camera.id"] == "cam1"
+    assert cfg.site_values["camera.x_m"] != base.site_values["camera.x_m"]
+    assert cfg.site == base.site and cfg.params == base.params
+    assert {k: v for k, v in cfg.site_values.items() if not k.startswith("camera.")} == \
+        {k: v for k, v in base.site_values.items() if not k.startswith("camera.")}
+    assert cfg.sources[-1] == str(CAM2)
+
+
+def test_a_camera_file_with_road_keys_or_missing_camera_keys_is_refused(tmp_path):
+    text = CAM2.read_text()
+    road = write(tmp_path, text + "\n[ramp.r2]\nlength_m = 50.0\n", "road.toml")
+    with pytest.raises(ConfigError, match="road.toml: unknown key 'ramp.r2.length_m'"):
+        config.with_camera(config.load(), road)
+    short = write(tmp_path, text.replace("pitch_deg = 10.0", ""), "short.toml")
+    with pytest.raises(ConfigError, match="short.toml: missing key 'camera.pitch_deg'"):
+        config.with_camera(config.load(), short)
+    few = text[:text.index("[camera.calibration]")] + (
+        "[camera.calibration]\nimage_px = [[1, 1], [2, 2], [3, 3]]\n"
+        "road_m = [[1, 1], [2, 2], [3, 3]]\n")
+    with pytest.raises(ConfigError, match="few.toml: .*a homography needs at least 4 pairs"):
+        config.with_camera(config.load(), write(tmp_path, few, "few.toml"))
+
+
 def test_not_toml_rejected(tmp_path):
     bad = write(tmp_path, "name = [unclosed")
     with pytest.raises(ConfigError, match="not valid TOML"):

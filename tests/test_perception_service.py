@@ -137,7 +137,7 @@ def test_tracking_evaluation_scores_every_variant(tmp_path):
         assert np.isfinite(s["pos_err_median_m"]), name
     # the offset that makes the contact point a front bumper is about a car length
     assert 2.0 < res["variants"]["default"]["point_offset_m"] < 6.0
-    assert (tmp_path / "table.md").read_text().count("| default") == 2
+    assert (tmp_path / "table.md").read_text().count("| default") == 3
     assert (tmp_path / "metrics.json").is_file()
 
 

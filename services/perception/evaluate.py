@@ -10,7 +10,11 @@ variant then runs on the same detections:
   centre as the vehicle's point;
 * ``default``: the default tracker, ground contact point;
 * ``default-centre``: the default tracker with the paper's centre point (the position-point
-  comparison the issue asks for).
+  comparison the issue asks for);
+* ``default-unstabilised``: the default tracker without undoing the pole's sway
+  (services/perception/stabilize.py) before the homography; ``paper`` has none either. The
+  stabiliser sees the minute of frames before each sequence first (LEAD_IN_S, at 5 frames/s), as
+  a camera that has been running does.
 
 Scored: MOTA, IDF1, HOTA (trackeval, services/perception/mot.py, checked against the known
 answer) on the vehicles a detector can be asked to see (within ``RANGE_M`` of the camera, at
@@ -49,10 +53,13 @@ MIN_SIDE_PX = 6.0
 HELDOUT_SEEDS = (2001, 2002, 2003)
 CALIBRATION_SEED = 2101
 VARIANTS = {
-    "paper": dict(mode="paper", position_point="centre"),
-    "default": dict(mode="default", position_point="contact"),
-    "default-centre": dict(mode="default", position_point="centre"),
+    "paper": dict(mode="paper", position_point="centre", stabilize=False),
+    "default": dict(mode="default", position_point="contact", stabilize=True),
+    "default-centre": dict(mode="default", position_point="centre", stabilize=True),
+    "default-unstabilised": dict(mode="default", position_point="contact", stabilize=False),
 }
+LEAD_IN_S = 60.0
+LEAD_IN_HZ = 5.0
 
 
 def variant_settings(paper_threshold: float | None = None,
@@ -101,6 +108,22 @@ def render_sequence(cfg: Any, seed: int, camera: Any, effects: Any, frames: int,
                        effects=effects, frame_rate_hz=frame_rate_hz)
 
 
+def sway_of(cfg: Any, seed: int, camera: Any, effects: Any, seq: list[Any],
+            start_s: float = 110.0) -> np.ndarray:
+    """(n, 2) px: the stabiliser's sway estimate for each frame of seq, after it has seen the
+    LEAD_IN_S before the sequence (rendered at LEAD_IN_HZ) as a running camera would have."""
+    from services.perception.stabilize import Stabilizer
+    from sim.render import twin_frames
+
+    st = Stabilizer()
+    n = int(LEAD_IN_S * LEAD_IN_HZ)
+    for fr in twin_frames(cfg, seed, camera, (start_s - LEAD_IN_S + i / LEAD_IN_HZ
+                                              for i in range(n)),
+                          effects=effects, frame_rate_hz=LEAD_IN_HZ):
+        st.shift(fr.image, fr.t_s)
+    return np.array([st.shift(fr.image, fr.t_s) for fr in seq]).reshape(-1, 2)
+
+
 def _required(t: Any) -> bool:
     x1, y1, x2, y2 = t.box_px
     return (t.range_m <= RANGE_M and t.visibility >= MIN_VISIBILITY
@@ -116,12 +139,17 @@ def _match(a: np.ndarray, b: np.ndarray, thr: float = 0.5) -> list[tuple[int, in
 
 
 def score_sequence(frames: list[Any], dets: list[Detections], variant: dict, pipeline_bits,
-                   point_offset_m: float) -> dict[str, Any]:
-    """MOT metrics and road-position errors of one tracker variant on one sequence."""
+                   point_offset_m: float, sway: np.ndarray | None = None) -> dict[str, Any]:
+    """MOT metrics and road-position errors of one tracker variant on one sequence; sway
+    (n, 2) px is subtracted from the image points before the homography when the variant
+    stabilises."""
     from services.perception.camera import apply_homography
 
     road_from_image, roadmap, camera_xy = pipeline_bits
-    tracker = Tracker(TrackerParams(**variant))
+    params = dict(variant)
+    if not params.pop("stabilize", False) or sway is None:
+        sway = np.zeros((len(frames), 2))
+    tracker = Tracker(TrackerParams(**params))
     gt_rows: dict[int, list] = {}
     tr_rows: dict[int, list] = {}
     pos_err: list[float] = []
@@ -146,15 +174,15 @@ def score_sequence(frames: list[Any], dets: list[Detections], variant: dict, pip
         # and neither is a box whose road point lies outside the evaluated range
         drop = {rest[i] for i, _ in _match(boxes[rest], gt_ign, IGNORE_IOU)} if rest else set()
         if rest:
-            pts = apply_homography(road_from_image,
-                                   np.array([outs[i].point_px for i in rest]).reshape(-1, 2))
+            pts = apply_homography(road_from_image, np.array(
+                [outs[i].point_px for i in rest]).reshape(-1, 2) - sway[k])
             far = np.linalg.norm(pts - camera_xy, axis=1) > RANGE_M + RANGE_MARGIN_M
             drop |= {i for i, f in zip(rest, far, strict=True) if f}
         tr_rows[k + 1] = [(o.track_id, o.box[0], o.box[1], o.box[2] - o.box[0],
                            o.box[3] - o.box[1]) for i, o in enumerate(outs) if i not in drop]
         if on_req:
             idx = list(on_req)
-            pts = np.array([outs[i].point_px for i in idx])
+            pts = np.array([outs[i].point_px for i in idx]) - sway[k]
             located = roadmap.locate(apply_homography(road_from_image, pts))
             for i, rp in zip(idx, located, strict=True):
                 t = req[on_req[i]]
@@ -241,7 +269,8 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
     cfg = config.load()
     base = CameraSetup.from_site_values(cfg.site_values).camera
     variants = variant_settings(paper_threshold, default_params)
-    thresholds = {name: TrackerParams(**v).low_score for name, v in variants.items()}
+    thresholds = {name: TrackerParams(**{k: x for k, x in v.items() if k != "stabilize"}
+                                      ).low_score for name, v in variants.items()}
     # the detector runs once at the lowest threshold; each variant's tracker drops what scores
     # below its own low_score
     detector = Detector(weights, score_threshold=min(thresholds.values()))
@@ -262,10 +291,11 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
     cam0 = heldout_camera(base, 0)
     cal = render_sequence(cfg, CALIBRATION_SEED, cam0, fx, frames)
     cal_dets, _ = detect_all(cal)
+    cal_sway = sway_of(cfg, CALIBRATION_SEED, cam0, fx, cal)
     bits0 = (np.linalg.inv(cam0.homography()), roadmap, np.array([cam0.x_m, cam0.y_m]))
     offsets = {}
     for name, v in variants.items():
-        e = score_sequence(cal, cal_dets, v, bits0, 0.0)["pos_err_m"]
+        e = score_sequence(cal, cal_dets, v, bits0, 0.0, cal_sway)["pos_err_m"]
         offsets[name] = -float(np.median(e)) if e else 0.0
     log(f"point offsets measured on seed {CALIBRATION_SEED}: "
         + ", ".join(f"{k} {v:+.2f} m" for k, v in offsets.items()))
@@ -276,9 +306,10 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
         seq = render_sequence(cfg, seed, cam, fx, frames)
         dets, cpu = detect_all(seq)
         det_cpu += cpu
+        sway = sway_of(cfg, seed, cam, fx, seq)
         bits = (np.linalg.inv(cam.homography()), roadmap, np.array([cam.x_m, cam.y_m]))
         for name, v in variants.items():
-            per_variant[name].append(score_sequence(seq, dets, v, bits, offsets[name]))
+            per_variant[name].append(score_sequence(seq, dets, v, bits, offsets[name], sway))
         log(f"sequence seed {seed}: {len(seq)} frames, "
             + ", ".join(f"{n} HOTA {r[-1]['HOTA']:.3f}" for n, r in per_variant.items()))
     summary = {}

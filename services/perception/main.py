@@ -9,8 +9,10 @@ Sources (services/perception/sources.py): a video file, an image folder, or an R
 a dropped stream is reconnected with backoff and a frozen one held back, both logged and
 counted. A frame the pipeline refuses is counted and skipped; the service goes on.
 
-The camera's calibration (image -> road homography) is the site file's `camera.*` keys; a
-camera other than the site's own is described by a site file of its own (`--site`).
+The camera's calibration (image -> road homography) is the site file's `camera.*` keys; another
+pole of the same site is a camera file holding those keys alone (`--camera-file
+deploy/sites/cameras/cam2.toml`), and a camera of another site a site file of its own
+(`--site`).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ def build_pipeline(cfg: config.Config, weights: str | None, tracker_mode: str | 
     from services.perception.model import Detector
     from services.perception.pipeline import CameraPipeline
     from services.perception.roadmap import RoadMap
+    from services.perception.stabilize import Stabilizer
     from sim.arm import geometry
 
     setup = CameraSetup.from_site_values(cfg.site_values)
@@ -46,7 +49,9 @@ def build_pipeline(cfg: config.Config, weights: str | None, tracker_mode: str | 
     roadmap = RoadMap.from_site(cfg.site, geometry(cfg))
     return setup, fit, CameraPipeline(setup.camera_id, detector, tracker, fit.road_from_image,
                                       roadmap, site=cfg.site.name,
-                                      point_offset_m=p["perception.point_offset_m"])
+                                      point_offset_m=p["perception.point_offset_m"],
+                                      stabilizer=Stabilizer() if p["perception.stabilize"]
+                                      else None)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -55,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="video file, image folder, or rtsp:// / http:// stream")
     ap.add_argument("--weights", default=None, help="model weights (default: the committed)")
     ap.add_argument("--tracker-mode", default=None, help="paper or default")
+    ap.add_argument("--camera-file", default=None,
+                    help="another pole of the site: a camera file (deploy/sites/cameras/) "
+                         "instead of the site file's camera")
     ap.add_argument("--fps", type=float, default=None,
                     help="frame rate of a file or folder (default: the container's, or 25)")
     ap.add_argument("--fast", action="store_true",
@@ -68,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     from services.perception.sources import SourceError, open_source
 
     try:
+        if args.camera_file:
+            cfg = config.with_camera(cfg, args.camera_file)
         setup, fit, pipe = build_pipeline(cfg, args.weights, args.tracker_mode)
         src = open_source(args.source, fps=args.fps, start_ns=time.time_ns())
     except (SourceError, ValueError, OSError) as err:
@@ -125,9 +135,10 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         src.close()
         bus.close()
-        log.info("perception %s stopped: %s, size_mismatch %d; source %s", args.instance,
-                 dataclasses.asdict(pipe.counters), size_mismatch,
-                 dataclasses.asdict(src.counters))
+        log.info("perception %s stopped: %s, size_mismatch %d; source %s; stabiliser %s",
+                 args.instance, dataclasses.asdict(pipe.counters), size_mismatch,
+                 dataclasses.asdict(src.counters),
+                 dataclasses.asdict(pipe.stabilizer.counters) if pipe.stabilizer else "off")
     return 0
 
 

@@ -13,7 +13,9 @@ the lane by ``point_offset_m`` so that it stands for the vehicle's front bumper,
 rest of the system (SUMO, guidance) calls the vehicle's position: for a camera that sees the
 traffic from behind, the contact point of the box is the car's rear, about a car length behind
 its front. The offset is a site parameter (``perception.point_offset_m``), measured by
-``rampguide eval tracking``.
+``rampguide eval tracking``. With a stabiliser (services/perception/stabilize.py,
+``perception.stabilize``), the point is first moved back by the frame's sway, since the
+homography is the pole's at rest.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from schemas import messages as m
 from services.perception.camera import apply_homography
 from services.perception.core import Detections, Tracker
 from services.perception.roadmap import RoadMap
+from services.perception.stabilize import Stabilizer
 
 __all__ = ["CameraPipeline", "PipelineCounters", "PipelineResult"]
 
@@ -52,7 +55,8 @@ class PipelineResult:
 class CameraPipeline:
     def __init__(self, camera_id: str, detector, tracker: Tracker,
                  road_from_image: np.ndarray, roadmap: RoadMap, *, site: str = "site",
-                 point_offset_m: float = 0.0, class_names: tuple[str, ...] = CLASS_NAMES):
+                 point_offset_m: float = 0.0, class_names: tuple[str, ...] = CLASS_NAMES,
+                 stabilizer: Stabilizer | None = None):
         self.camera_id = camera_id
         self.detector = detector
         self.tracker = tracker
@@ -61,6 +65,7 @@ class CameraPipeline:
         self.site = site
         self.point_offset_m = float(point_offset_m)
         self.class_names = class_names
+        self.stabilizer = stabilizer
         self.counters = PipelineCounters()
 
     def _name(self, c: int) -> str:
@@ -69,6 +74,8 @@ class CameraPipeline:
     def process(self, image: np.ndarray, t_ns: int, frame_index: int) -> PipelineResult:
         det = Detections.of(self.detector.detect(image))
         tracks = self.tracker.update(det, t_ns / 1e9)
+        sway = (self.stabilizer.shift(image, t_ns / 1e9) if self.stabilizer is not None
+                else (0.0, 0.0))
         self.counters.frames += 1
         self.counters.detections += len(det)
         dets = [m.Detection(x1_px=float(b[0]), y1_px=float(b[1]), x2_px=float(b[2]),
@@ -76,7 +83,8 @@ class CameraPipeline:
                             score=float(min(max(s, 0.0), 1.0)))
                 for b, s, c in zip(det.boxes, det.scores, det.classes, strict=True)
                 if b[2] > b[0] and b[3] > b[1]]
-        pts = np.array([t.point_px for t in tracks], dtype=float).reshape(-1, 2)
+        pts = np.array([t.point_px for t in tracks], dtype=float).reshape(-1, 2) \
+            - np.asarray(sway)
         road = apply_homography(self.road_from_image, pts) if len(pts) else pts
         located = self.roadmap.locate(road) if len(pts) else []
         out, xy = [], {}

@@ -101,8 +101,8 @@ class DataConfig:
     """What is rendered: seeds, cameras per seed, frame pairs per camera."""
 
     train_seeds: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7, 8)
-    cameras_per_seed: int = 3           # the first is the site's camera, the others jittered
-    pairs_per_camera: int = 30
+    cameras_per_seed: int = 8           # the first is the site's camera, the others jittered
+    pairs_per_camera: int = 15
     first_pair_s: float = 100.0         # simulated time of the first pair (traffic built up)
     pair_every_s: float = 2.0
     max_pair_gap_frames: int = 3        # the second frame of a pair is 1..this frames later
@@ -119,7 +119,7 @@ class DataConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    steps: int = 1800
+    steps: int = 6000
     pairs_per_batch: int = 4
     crop_w_px: int = 384
     crop_h_px: int = 192
@@ -132,6 +132,13 @@ class TrainConfig:
     identity_weight: float = 0.5
     temperature: float = 0.1
     scale_range: tuple[float, float] = (0.67, 1.5)
+    # A sensor's degradation drawn per pair on top of what the renderer drew (sensor_share of
+    # the pairs): Gaussian blur (sigma, px), contrast towards the crop's mean (a dull day), and
+    # pixel noise (DN): a camera's lens, weather and gain are not the renderer's few settings.
+    sensor_share: float = 0.5
+    blur_sigma_px: tuple[float, float] = (0.3, 1.5)
+    contrast: tuple[float, float] = (0.6, 1.0)
+    noise_std_dn: tuple[float, float] = (0.0, 7.0)
     seed: int = 0
     threads: int = 1   # 2 threads on a machine shared with a busy sweep ran 5x slower
 
@@ -475,10 +482,12 @@ def make_batch(ds: Dataset, pair_indices: np.ndarray, rng: np.random.Generator,
         gains = rng.normal(1.0, 0.08, 3).clip(0.75, 1.25)
         offset = float(rng.normal(0.0, 0.04))
         jitter = rng.normal(0.0, 1.0, (2, 64, 4))
+        sensor = _draw_sensor(rng, tcfg)
         for f_idx, frame in enumerate((a, b)):
             img = _crop(ds.frames[frame], x0, y0, scale, cw, ch)
             if flip:
                 img = img[:, ::-1]
+            img = _degrade(img, sensor, rng)
             x = img.astype(np.float32) * (gains / 255.0).astype(np.float32) + offset
             images.append(np.clip(x, 0.0, 1.0).transpose(2, 0, 1))
             lab = ds.labels_of(frame)
@@ -521,6 +530,32 @@ def make_batch(ds: Dataset, pair_indices: np.ndarray, rng: np.random.Generator,
         roi_boxes=torch.tensor(rois, dtype=torch.float32).reshape(-1, 4),
         roi_batch=torch.tensor(roi_b, dtype=torch.long),
         roi_ids=torch.tensor(roi_id, dtype=torch.long))
+
+
+def _draw_sensor(rng: np.random.Generator, tcfg: TrainConfig
+                 ) -> tuple[float, float, float] | None:
+    """One pair's sensor degradation (blur sigma px, contrast, noise DN), or None for none."""
+    if rng.random() >= tcfg.sensor_share:
+        return None
+    return (float(rng.uniform(*tcfg.blur_sigma_px)), float(rng.uniform(*tcfg.contrast)),
+            float(rng.uniform(*tcfg.noise_std_dn)))
+
+
+def _degrade(img: np.ndarray, sensor: tuple[float, float, float] | None,
+             rng: np.random.Generator) -> np.ndarray:
+    """img (H, W, 3) blurred, flattened towards its mean and noised as sensor says; float32 DN
+    (0-255), or img itself when sensor is None."""
+    if sensor is None:
+        return img
+    sigma, contrast, noise = sensor
+    x = np.ascontiguousarray(img, dtype=np.float32)
+    if sigma > 0.0:
+        x = cv2.GaussianBlur(x, (0, 0), sigma)
+    mean = x.mean(axis=(0, 1), keepdims=True)
+    x = mean + (x - mean) * contrast
+    if noise > 0.0:
+        x = x + rng.normal(0.0, noise, x.shape).astype(np.float32)
+    return np.clip(x, 0.0, 255.0)
 
 
 def _pad(n_px: int) -> int:
@@ -933,7 +968,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.perception.train",
                                  description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True, help="folder for the weights")
-    ap.add_argument("--minutes", type=float, default=15.0,
+    ap.add_argument("--minutes", type=float, default=90.0,
                     help="wall-time cap of the training steps (rendering not included)")
     ap.add_argument("--seed", type=int, default=0, help="training seed (batches, init)")
     ap.add_argument("--steps", type=int, default=TrainConfig.steps)
@@ -974,6 +1009,11 @@ def main(argv: list[str] | None = None) -> int:
     log(f"trained {res.steps_done} steps in {res.seconds:.0f} s"
         + (" (stopped by --minutes)" if res.capped else ""))
     del ds
+    # the weights are written before the scoring, so that nothing after training can lose them
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    save_model(res.model, out / WEIGHTS_FILE)
+    export_torchscript(res.model, out / TORCHSCRIPT_FILE)
     log(f"scoring on held-out seed {dcfg.heldout_seed} ({dcfg.heldout_pairs} frame pairs, "
         "the site's camera)")
     t_eval = time.perf_counter()
@@ -990,10 +1030,6 @@ def main(argv: list[str] | None = None) -> int:
     log(f"embeddings: cos same vehicle {emb['same_vehicle_cos_mean']:.3f}, other vehicles "
         f"{emb['other_vehicle_cos_mean']:.3f}; best match is itself {emb['top1_share']:.3f}, "
         f"Hungarian right {emb['hungarian_share']:.3f}")
-    out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    save_model(res.model, out / WEIGHTS_FILE)
-    export_torchscript(res.model, out / TORCHSCRIPT_FILE)
     final = _mean_losses(res.history[-100:]) if res.history else {}
     report = {
         "command": "python -m services.perception.train " + " ".join(argv or sys.argv[1:]),
