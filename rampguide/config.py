@@ -145,6 +145,10 @@ SITE_KEYS: tuple[Key, ...] = (
     Key("camera.image_width_px", int, "image width, px", 16, 8192),
     Key("camera.image_height_px", int, "image height, px", 16, 8192),
     Key("camera.frame_rate_hz", float, "frames per second", 1, 240),
+    Key("camera.max_range_m", float,
+        "tracks farther than this from the pole are not published: the camera's useful range "
+        "(far off a box is a few pixels and a false positive on a marking stands still), m",
+        10, 5000),
     Key("camera.calibration.image_px", list,
         "calibration points in the image, [u, v] px (pixel centres; (0, 0) is the top-left "
         "pixel), paired in order with camera.calibration.road_m", -100000, 100000),
@@ -254,6 +258,9 @@ PARAM_KEYS: tuple[Key, ...] = (
         "another vehicle, m", 1, 500),
     Key("denoise.lost_after_s", float, "a vehicle no camera has seen for this long is dropped, s",
         0.1, 60),
+    Key("denoise.min_travel_m", float,
+        "a vehicle is published once its estimate has moved this far from where a camera first "
+        "saw it (a false positive on a sign stands still), m; 0 publishes at once", 0, 50),
     Key("perception.tracker_mode", str,
         "camera tracker: 'paper' (cosine + Hungarian only) or 'default' (measured better)",
         choices=("paper", "default")),

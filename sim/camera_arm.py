@@ -152,6 +152,8 @@ class _Accuracy:
         self.bound_checks = 0
         self.bound_wrong = 0                  # bound, but the track is > MATCH_M off it
         self.ghosts = 0                       # fused vehicles with no true one within MATCH_M
+        self.ghosts_twin = 0   # ... of them with another fused vehicle within MATCH_M (a double)
+        self.ghosts_still = 0  # ... of them standing still (below 1 m/s)
         self.fused_near = 0
         self.fused_per_cycle: list[int] = []
 
@@ -169,6 +171,7 @@ class _Accuracy:
             lst.sort()
         fused_pos = [(_corridor(t.part), self._station(t.part, t.distance_m), t.vehicle_id)
                      for t in fused]
+        speed_of = {t.vehicle_id: t.speed_mps for t in fused}
         self.fused_per_cycle.append(len(fused_pos))
         near_lo, near_hi = NEAR_RANGE_M
 
@@ -190,6 +193,9 @@ class _Accuracy:
                 self.fused_near += 1
                 if hit is None or abs(hit[0] - s) > MATCH_M:
                     self.ghosts += 1
+                    self.ghosts_twin += any(g2 != gid and c2 == c and abs(s2 - s) <= MATCH_M
+                                            for c2, s2, g2 in fused_pos)
+                    self.ghosts_still += speed_of[gid] < 1.0
                 else:
                     self.err_near.append(s - hit[0])
             obu = obu_of.get(gid)
@@ -235,6 +241,9 @@ class _Accuracy:
             "binding_checks": self.bound_checks,
             "binding_wrong": self.bound_wrong,
             "ghost_share_near": self.ghosts / self.fused_near if self.fused_near else math.nan,
+            "ghosts_near": self.ghosts,
+            "ghosts_near_double": self.ghosts_twin,
+            "ghosts_near_still": self.ghosts_still,
             "fused_vehicles_per_cycle_mean": (float(np.mean(self.fused_per_cycle))
                                               if self.fused_per_cycle else 0.0),
             "recall_by_station": recall,
@@ -290,9 +299,7 @@ def run_camera_arm(cfg: Config, seed: int, *, camera_rate_hz: float = CAMERA_RAT
     setup_cpu = time.process_time() - cpu0
     with open_arm(cfg, seed, prepared=prepared, trace=trace) as sim:
         geo = sim.geo
-        fusion = Fusion(geo, p["denoise.gate_m"], p["denoise.lost_after_s"],
-                        meas_std_m=p["denoise.meas_std_m"], jerk_psd=p["denoise.q"],
-                        jump_m=p["denoise.jump_m"], lag_s=p["denoise.lag_s"])
+        fusion = Fusion.from_params(geo, p)
         binder = Binder(binding_config(p), geo)
         acc = _Accuracy(geo)
         feed = TwinFeed(sim)
@@ -558,8 +565,9 @@ def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         xs = [x[key] for x in pc if x[key] == x[key]]
         out[f"camera_{key}"] = float(statistics.median(xs)) if xs else math.nan
     for key in ("frames", "detections", "tracks", "fused_vehicles", "bindings",
-                "binding_wrong", "binding_checks", "advice_addressed", "advice_delivered"):
-        out[f"camera_{key}"] = int(sum(x[key] for x in pc))
+                "binding_wrong", "binding_checks", "advice_addressed", "advice_delivered",
+                "ghosts_near", "ghosts_near_double", "ghosts_near_still"):
+        out[f"camera_{key}"] = int(sum(x.get(key, 0) for x in pc))
     # recall by station over all seeds
     bins = pc[0]["recall_by_station"] if pc else []
     recall = []
@@ -638,6 +646,11 @@ def format_table(cfg: Config, rows: Sequence[Mapping[str, Any]], s: Mapping[str,
         f"station {s['camera_first_advice_station_median_m']:.0f} m (median; R2 begins at "
         f"{-(cfg.site.r2_length_m):g} m). CPU per frame (render + detect + track): "
         f"{s['camera_cpu_ms_per_frame_mean']:.1f} ms.",
+        f"Fused vehicles at stations {NEAR_RANGE_M[0]:g}..{NEAR_RANGE_M[1]:g} m with no true "
+        f"vehicle within {MATCH_M:g} m: median share {s['camera_ghost_share_near']:.1%} over "
+        f"seeds; of {s['camera_ghosts_near']} such (vehicle, cycle) sightings, "
+        f"{s['camera_ghosts_near_double']} had another fused vehicle within {MATCH_M:g} m (a "
+        f"double) and {s['camera_ghosts_near_still']} stood still.",
         "",
         "Camera coverage, recall of true vehicles by station (a fused vehicle within "
         f"{MATCH_M:g} m on the same corridor), all seeds:",

@@ -192,6 +192,32 @@ def test_single_outlier_observations_are_gated_and_counted():
     assert tr.speed_mps == pytest.approx(20.0, abs=1.0)
 
 
+def test_a_track_that_never_moves_is_not_published_with_min_travel():
+    """A false positive on a sign 200 m away stands still from its first frame; a car crawling
+    at 2 m/s enters the view moving. With min_travel_m the first is never shown and counted
+    when it expires; the second is shown once it has moved that far."""
+    rng = np.random.default_rng(3)
+    shown = {0.0: set(), 3.0: set()}
+    first_shown_k = {}
+    for min_travel in shown:
+        fusion = Fusion(GEO, meas_std_m=0.5, min_travel_m=min_travel)
+        for k in range(70):
+            trs = [_trk(1, 900.0 + rng.normal(0.0, 0.5)), _trk(2, 300.0 + 0.2 * k)]
+            fusion.on_tracks(CameraTracks(t_ns=_ns(0.1 * k), camera_id="a", frame_index=k,
+                                          tracks=trs if k < 40 else []))
+            for t in fusion.trajectories(_ns(0.1 * k), "test").trajectories:
+                shown[min_travel].add(round(t.distance_m, -2))
+                first_shown_k.setdefault((min_travel, round(t.distance_m, -2)), k)
+        if min_travel:
+            assert fusion.counters.never_moved == 1 and fusion.counters.expired == 2
+    assert shown[0.0] == {900.0, 300.0}
+    assert shown[3.0] == {300.0}
+    # the crawling car: 3 m at 2 m/s is 1.5 s, give or take the smoothing
+    assert 10 <= first_shown_k[(3.0, 300.0)] <= 25
+    with pytest.raises(ValueError, match="min_travel_m"):
+        Fusion(GEO, min_travel_m=-1.0)
+
+
 def test_thousands_of_tracks_pass_through_in_bounded_memory():
     # 3 000 vehicles cross one camera's view, one entering per frame, each seen for 30 frames:
     # finished vehicles expire after lost_after_s (10 frames), and each live vehicle's smoother

@@ -78,6 +78,27 @@ def test_pipeline_tracks_rendered_vehicles_at_their_true_road_position(rendered)
 
 
 @pytest.mark.sumo
+def test_tracks_beyond_the_camera_range_are_counted_not_published(rendered):
+    import cv2
+
+    from services.perception.main import build_pipeline
+
+    out, _pos = rendered
+    cfg = config.load(overrides=["site.camera.max_range_m=80"])
+    setup, _fit, pipe = build_pipeline(cfg, None)
+    pole = np.array([setup.camera.x_m, setup.camera.y_m])
+    published = 0
+    for k, f in enumerate(sorted((out / "img1").glob("*.png"))[:20]):
+        res = pipe.process(cv2.imread(str(f)), t_ns=int(k * 40e6), frame_index=k)
+        for tr in res.tracks.tracks:
+            assert np.hypot(tr.x_m - pole[0], tr.y_m - pole[1]) <= 80.0
+            published += 1
+    assert published > 20 and pipe.counters.beyond_range > 20, pipe.counters
+    with pytest.raises(ValueError, match="camera_xy_m"):
+        type(pipe)("c", None, None, np.eye(3), None, max_range_m=50.0)
+
+
+@pytest.mark.sumo
 def test_perception_service_publishes_tracks_of_its_camera_on_the_bus(rendered, tmp_path):
     out, _pos = rendered
     hub = free_port()

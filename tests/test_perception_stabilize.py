@@ -152,3 +152,45 @@ def test_on_the_rendered_twin_the_estimate_follows_the_renderer_shaken_pose():
     rms_err = float(np.sqrt(np.mean((est - true) ** 2)))
     assert rms_true > 0.4, "the windy day should sway the image"
     assert rms_err < 0.4 * rms_true, (rms_err, rms_true)
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_the_pipeline_moves_far_vehicles_back_by_the_sway_before_the_homography():
+    """The site camera on a gusty day through the live pipeline (services/perception/main.py:
+    build_pipeline), stabilised and not: far vehicles' road positions are nearer the truth
+    with the stabiliser, which has watched the scene for a minute first."""
+    from rampguide import config
+    from services.perception.main import build_pipeline
+    from sim.render import Effects, twin_frames
+
+    windy = Effects(shake_std_deg=0.1, shake_roll_std_deg=0.0)
+    errors = {}
+    for stabilize in (True, False):
+        cfg = config.load(overrides=[f"perception.stabilize={str(stabilize).lower()}"])
+        setup, _fit, pipe = build_pipeline(cfg, None)
+        assert (pipe.stabilizer is not None) == stabilize
+        if stabilize:
+            for fr in twin_frames(cfg, 4, setup.camera, (40.0 + 0.2 * i for i in range(300)),
+                                  effects=windy, frame_rate_hz=5.0):
+                pipe.stabilizer.shift(fr.image, fr.t_s)
+        errs = []
+        for k, fr in enumerate(twin_frames(cfg, 4, setup.camera,
+                                           (100.0 + 0.04 * i for i in range(100)),
+                                           effects=windy, frame_rate_hz=25.0)):
+            res = pipe.process(fr.image, int(fr.t_s * 1e9), k)
+            for tr in res.tracks.tracks:
+                near = [t for t in fr.truth if t.part == tr.part and t.range_m > 70.0
+                        and abs(t.distance_m - tr.distance_m) < 6.0]
+                if near and k >= 5:
+                    errs.append(min(abs(t.distance_m - tr.distance_m) for t in near))
+        assert len(errs) > 100
+        errors[stabilize] = float(np.median(errs))
+    assert errors[True] < 0.75 * errors[False], errors
+
+
+def test_a_frame_that_is_no_image_is_refused_by_shape():
+    st = Stabilizer()
+    with pytest.raises(ValueError, match=r"shape \(4, 5, 2\) is no image"):
+        st.shift(np.zeros((4, 5, 2), np.uint8), 0.0)
+    assert st.counters.frames == 1 and not st.settled

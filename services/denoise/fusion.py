@@ -28,7 +28,11 @@ Why the pieces are as they are:
   does not matter. An observation older than the vehicle's newest is counted late and dropped.
 * A vehicle is published once it has been observed at two different times (one frame gives a
   position but no speed, and a guessed speed of 0 on the mainline would make guidance see a
-  stopped car) and dropped lost_after_s after its last observation; camera track associations
+  stopped car) and, with min_travel_m, once its estimate has moved that far from where it was
+  first seen: a camera's false positive on a road marking or a sign far away stands still from
+  its first frame on, while a vehicle enters a camera's view moving (a car stopped in a queue
+  was seen moving before; one hidden behind a lorry and found again is the same vehicle). It is
+  dropped lost_after_s after its last observation; camera track associations
   expire with it, so memory is bounded by the traffic on the site (and each smoother holds at
   most about a second of samples).
 """
@@ -37,6 +41,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -66,6 +72,7 @@ class FusionCounters:
     jumps: int = 0          # camera tracks that jumped beyond jump_m from their vehicle
     outliers: int = 0       # observations the smoother's gate rejected
     reinits: int = 0        # smoothers restarted after a real jump
+    never_moved: int = 0    # vehicles expired without having moved min_travel_m (never shown)
 
 
 @dataclasses.dataclass
@@ -79,6 +86,8 @@ class _Vehicle:
     obs: list[float]         # stations observed at t_ns (several cameras)
     updates: int = 0         # distinct observation times
     camera: str = ""         # camera of the newest observation
+    first_station: float = 0.0
+    moved: bool = False      # its estimate has been min_travel_m from first_station
 
 
 def _path(part: Part, lane: int) -> tuple[str, int]:
@@ -96,12 +105,16 @@ class Fusion:
 
     def __init__(self, geo: Geometry, gate_m: float = 4.0, lost_after_s: float = 2.0, *,
                  meas_std_m: float = 0.5, jerk_psd: float = 0.3, length_m: float = 5.0,
-                 min_updates: int = 2, jump_m: float = 10.0, lag_s: float = 0.5) -> None:
+                 min_updates: int = 2, jump_m: float = 10.0, lag_s: float = 0.5,
+                 min_travel_m: float = 0.0) -> None:
         for name, value in (("gate_m", gate_m), ("lost_after_s", lost_after_s),
                             ("meas_std_m", meas_std_m), ("jerk_psd", jerk_psd),
                             ("length_m", length_m), ("jump_m", jump_m), ("lag_s", lag_s)):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, not {value!r}")
+        if not (math.isfinite(min_travel_m) and min_travel_m >= 0):
+            raise ValueError(f"min_travel_m must be a number >= 0, not {min_travel_m!r}")
+        self.min_travel_m = min_travel_m
         self.geo = geo
         self.gate_m = gate_m
         self.jump_m = jump_m
@@ -117,6 +130,17 @@ class Fusion:
         self.camera_t_ns: dict[str, int] = {}
         self._next = 1
         self._offsets = {p: geo.station(VehicleState("", p, 0.0, 0.0)) for p in Part}
+
+    @classmethod
+    def from_params(cls, geo: Geometry, p: Mapping[str, Any],
+                    lost_after_s: float | None = None) -> Fusion:
+        """The fusion stage the parameter file's denoise.* keys describe (the live service and
+        the camera-fed simulation alike)."""
+        return cls(geo, p["denoise.gate_m"],
+                   p["denoise.lost_after_s"] if lost_after_s is None else lost_after_s,
+                   meas_std_m=p["denoise.meas_std_m"], jerk_psd=p["denoise.q"],
+                   jump_m=p["denoise.jump_m"], lag_s=p["denoise.lag_s"],
+                   min_travel_m=p["denoise.min_travel_m"])
 
     # -- smoother --------------------------------------------------------------------------
 
@@ -175,7 +199,8 @@ class Fusion:
         gid = f"f{self._next}"
         self._next += 1
         v = _Vehicle(gid, _path(part, lane), part, lane, self._smoother(), t_ns, [station],
-                     updates=1, camera=camera)
+                     updates=1, camera=camera, first_station=station,
+                     moved=self.min_travel_m == 0.0)
         self.vehicles[gid] = v
         self.counters.new_vehicles += 1
         return v
@@ -277,6 +302,7 @@ class Fusion:
     def _expire(self, t_ns: int) -> None:
         gone = [gid for gid, v in self.vehicles.items() if t_ns - v.t_ns > self.lost_after_ns]
         for gid in gone:
+            self.counters.never_moved += not self.vehicles[gid].moved
             del self.vehicles[gid]
         self.counters.expired += len(gone)
         self.assoc = {k: (gid, seen) for k, (gid, seen) in self.assoc.items()
@@ -309,6 +335,10 @@ class Fusion:
             if v.updates < self.min_updates:
                 continue
             x, sd = self._state_at(v, max(t_ns, v.t_ns))
+            if not v.moved:
+                if abs(float(x[0]) - v.first_station) < self.min_travel_m:
+                    continue
+                v.moved = True
             part, dist = self._road(v, float(x[0]))
             out.append(Trajectory(
                 vehicle_id=gid, part=part.value, distance_m=dist, lane=v.lane,

@@ -46,9 +46,7 @@ class DenoiseService:
         geo = Geometry(s.upstream_length_m, s.r1_length_m, s.r2_length_m, s.r3_length_m,
                        s.mainline_speed_limit_mps)
         self.lost_after_s = float(p["denoise.lost_after_s"])
-        self.fusion = Fusion(geo, p["denoise.gate_m"], self.lost_after_s,
-                             meas_std_m=p["denoise.meas_std_m"], jerk_psd=p["denoise.q"],
-                             jump_m=p["denoise.jump_m"], lag_s=p["denoise.lag_s"])
+        self.fusion = Fusion.from_params(geo, p, self.lost_after_s)
         self.lock = threading.Lock()
         self.newest_ns = 0
         self.published_ns = 0

@@ -135,9 +135,10 @@ def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
             c[0] += int(hits.sum())
             c[1] += int((counted & (matched < 0)).sum())
             c[2] += int(required.sum()) - int(hits.sum())
-        # The tracker as footage.run_clip feeds it: the detections at the detector's default
-        # threshold, in the frame's own pixels (footage._Scaled divides by the scale).
-        keep = d.scores >= SCORE_THRESHOLD
+        # The tracker as `rampguide eval footage` and the perception service feed it: the
+        # detections at the tracker's low_score, in the frame's own pixels (footage._Scaled
+        # divides by the scale).
+        keep = d.scores >= tracker.params.low_score
         s = big.shape[1] / image.shape[1]
         det = Detections(d.boxes[keep].astype(float) / s, d.scores[keep].astype(float),
                          d.classes[keep].astype(int), d.embeddings[keep])
@@ -163,6 +164,7 @@ def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
             "cpu_ms_per_frame_median": float(np.median(cpu) * 1e3) if cpu else 0.0,
         },
         "tracker": {
+            "score_threshold": tracker.params.low_score,
             "tracks": len(lengths),
             "tracks_crossing": sum(1 for v in lengths.values() if v >= MIN_CROSSING_FRAMES),
             "min_crossing_frames": MIN_CROSSING_FRAMES,

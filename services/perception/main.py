@@ -51,7 +51,9 @@ def build_pipeline(cfg: config.Config, weights: str | None, tracker_mode: str | 
                                       roadmap, site=cfg.site.name,
                                       point_offset_m=p["perception.point_offset_m"],
                                       stabilizer=Stabilizer() if p["perception.stabilize"]
-                                      else None)
+                                      else None,
+                                      camera_xy_m=(setup.camera.x_m, setup.camera.y_m),
+                                      max_range_m=cfg.site_values["camera.max_range_m"])
 
 
 def main(argv: list[str] | None = None) -> int:

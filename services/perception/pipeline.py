@@ -13,9 +13,10 @@ the lane by ``point_offset_m`` so that it stands for the vehicle's front bumper,
 rest of the system (SUMO, guidance) calls the vehicle's position: for a camera that sees the
 traffic from behind, the contact point of the box is the car's rear, about a car length behind
 its front. The offset is a site parameter (``perception.point_offset_m``), measured by
-``rampguide eval tracking``. With a stabiliser (services/perception/stabilize.py,
-``perception.stabilize``), the point is first moved back by the frame's sway, since the
-homography is the pole's at rest.
+``rampguide eval tracking``. Tracks farther from the pole than ``max_range_m`` (the site's
+``camera.max_range_m``) are counted and not published. With a stabiliser
+(services/perception/stabilize.py, ``perception.stabilize``), the point is first moved back by
+the frame's sway, since the homography is the pole's at rest.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ class PipelineCounters:
     detections: int = 0
     tracks: int = 0
     off_road: int = 0  # tracks whose point maps to no lane of the site (not published)
+    beyond_range: int = 0  # tracks farther from the pole than max_range_m (not published)
     bad_frames: int = 0  # frames the detector or tracker refused
 
 
@@ -56,7 +58,9 @@ class CameraPipeline:
     def __init__(self, camera_id: str, detector, tracker: Tracker,
                  road_from_image: np.ndarray, roadmap: RoadMap, *, site: str = "site",
                  point_offset_m: float = 0.0, class_names: tuple[str, ...] = CLASS_NAMES,
-                 stabilizer: Stabilizer | None = None):
+                 stabilizer: Stabilizer | None = None,
+                 camera_xy_m: tuple[float, float] | None = None,
+                 max_range_m: float = math.inf):
         self.camera_id = camera_id
         self.detector = detector
         self.tracker = tracker
@@ -66,16 +70,22 @@ class CameraPipeline:
         self.point_offset_m = float(point_offset_m)
         self.class_names = class_names
         self.stabilizer = stabilizer
+        if math.isfinite(max_range_m) and camera_xy_m is None:
+            raise ValueError("a finite max_range_m needs the camera's position camera_xy_m")
+        self.camera_xy_m = np.asarray(camera_xy_m if camera_xy_m is not None else (0.0, 0.0),
+                                      dtype=float)
+        self.max_range_m = float(max_range_m)
         self.counters = PipelineCounters()
 
     def _name(self, c: int) -> str:
         return self.class_names[c] if 0 <= c < len(self.class_names) else f"class{c}"
 
     def process(self, image: np.ndarray, t_ns: int, frame_index: int) -> PipelineResult:
-        det = Detections.of(self.detector.detect(image))
-        tracks = self.tracker.update(det, t_ns / 1e9)
+        # the sway first: a frame it refuses (ValueError) leaves the tracker as it was
         sway = (self.stabilizer.shift(image, t_ns / 1e9) if self.stabilizer is not None
                 else (0.0, 0.0))
+        det = Detections.of(self.detector.detect(image))
+        tracks = self.tracker.update(det, t_ns / 1e9)
         self.counters.frames += 1
         self.counters.detections += len(det)
         dets = [m.Detection(x1_px=float(b[0]), y1_px=float(b[1]), x2_px=float(b[2]),
@@ -91,6 +101,9 @@ class CameraPipeline:
         for tr, p, rp in zip(tracks, road, located, strict=True):
             if rp is None or not all(math.isfinite(v) for v in p):
                 self.counters.off_road += 1
+                continue
+            if float(np.hypot(*(p - self.camera_xy_m))) > self.max_range_m:
+                self.counters.beyond_range += 1
                 continue
             x1, y1, x2, y2 = tr.box
             if not (x2 > x1 and y2 > y1):

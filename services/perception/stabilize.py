@@ -96,7 +96,14 @@ class Stabilizer:
 
     def _prepare(self, image: np.ndarray) -> np.ndarray:
         img = np.asarray(image)
-        gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+        if img.ndim == 2 and img.size:
+            gray = img
+        elif img.ndim == 3 and img.shape[2] in (3, 4) and img.size:
+            gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3
+                                else cv2.COLOR_BGRA2GRAY)
+        else:
+            raise ValueError(f"stabiliser: a frame of shape {img.shape} is no image (expected "
+                             "H x W gray or H x W x 3 BGR)")
         return cv2.GaussianBlur(gray.astype(np.float32), (0, 0), self.params.blur_px)
 
     def shift(self, image: np.ndarray, t_s: float) -> tuple[float, float]:
