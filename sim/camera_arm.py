@@ -22,6 +22,10 @@ drivers as the other arms):
    the screen as in the other arms) to the SUMO vehicle whose OBU is bound to it; advice for a
    vehicle no OBU is bound to (any more) is not delivered.
 
+Further poles of the site (`--extra-camera deploy/sites/cameras/cam2.toml`) are rendered from the
+same twin at the same instants, each through a pipeline of its own, and fusion joins their
+tracks as the live denoise service joins several cameras'.
+
 What the camera does not see is unknown to guidance: one pole upstream of the gore covers R2
 from about 10 m after its start, the mainline beside it and R3, and the mainline downstream to
 about 150 m past the gore, thinning out beyond (the measured recall by station is part of the
@@ -275,6 +279,9 @@ def run_camera_arm(cfg: Config, seed: int, *, camera_rate_hz: float = CAMERA_RAT
     torch.set_num_threads(1)
     wall0, cpu0 = time.perf_counter(), time.process_time()
     p = cfg.params
+    ids = [c.site_values["camera.id"] for c in (cfg, *extra_cameras)]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"camera ids must differ: {ids}")
     scene = RoadScene.from_site(cfg.site)
     cams = []
     for k, c in enumerate((cfg, *extra_cameras)):
@@ -284,9 +291,6 @@ def run_camera_arm(cfg: Config, seed: int, *, camera_rate_hz: float = CAMERA_RAT
                             effects=effects if effects is not None else Effects(),
                             seed=seed if k == 0 else seed * 1000 + k, frame_rate_hz=camera_rate_hz)
         cams.append((setup, fit, pipe, renderer))
-    ids = [setup.camera_id for setup, *_ in cams]
-    if len(set(ids)) != len(ids):
-        raise ValueError(f"camera ids must differ: {ids}")
     setup, fit, pipe, _ = cams[0]
     node = GuidanceNode(cfg)
     cycle_s = node.params.cycle_s
@@ -674,6 +678,33 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
+def _nan_for_none(x: Any) -> Any:
+    if x is None:
+        return math.nan
+    if isinstance(x, dict):
+        return {k: _nan_for_none(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_nan_for_none(v) for v in x]
+    return x
+
+
+def _load_runs(files: Sequence[Path]) -> list[dict[str, Any]]:
+    """Rows of runs.jsonl files (JSON's nulls back to NaN), one per seed, the first kept."""
+    rows: dict[int, dict[str, Any]] = {}
+    for f in files:
+        for n, line in enumerate(f.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                row = _nan_for_none(json.loads(line))
+                seed = int(row["seed"])
+                row["camera"]["perception"]  # noqa: B018 - a camera-arm row has it
+            except (ValueError, KeyError, TypeError) as err:
+                raise ValueError(f"{f}:{n}: not a camera-arm run row ({err})") from None
+            rows.setdefault(seed, row)
+    return list(rows.values())
+
+
 def _seed_job(job: tuple[Config, int, float, str | None, Sequence[Config]]) -> dict[str, Any]:
     cfg, seed, camera_hz, weights, extra = job
     return run_seed(cfg, seed, camera_hz, weights, extra)
@@ -743,6 +774,11 @@ def main(argv: list[str] | None = None) -> int:
                          "rendered and run through a pipeline of its own (repeatable)")
     ap.add_argument("--jobs", type=int, default=1,
                     help="seeds run side by side in this many processes (default 1)")
+    ap.add_argument("--from-runs", dest="from_runs", action="append", default=[], type=Path,
+                    metavar="RUNS_JSONL",
+                    help="run nothing: the summary and table of earlier runs (runs.jsonl of "
+                         "runs with the same settings, e.g. seeds split over machines; "
+                         "repeatable, a seed's first row counts)")
     ap.add_argument("--out", type=Path, default=Path("out/camera-arm"))
     args = ap.parse_args(argv)
     if args.seeds < 1 or not args.camera_hz > 0 or args.jobs < 1:
@@ -771,12 +807,20 @@ def main(argv: list[str] | None = None) -> int:
         (args.out / f"{name}.md").write_text(text)
         print(text)
         return 0
-    runs = args.out / "runs.jsonl"
-    runs.write_text("")
     rows = []
     t0 = time.perf_counter()
-    for row in _run_seeds(cfg, seeds, args.camera_hz, args.weights, extra, args.jobs,
-                          args.max_wall_min, t0):
+    if args.from_runs:
+        try:
+            rows = _load_runs(args.from_runs)
+        except (OSError, ValueError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        ids = rows[0]["camera"]["perception"].get("camera_ids", ids) if rows else ids
+    runs = args.out / "runs.jsonl"
+    if not args.from_runs:
+        runs.write_text("")
+    for row in (() if args.from_runs else _run_seeds(cfg, seeds, args.camera_hz, args.weights,
+                                                     extra, args.jobs, args.max_wall_min, t0)):
         seed = row["seed"]
         rows.append(row)
         with runs.open("a") as fh:
@@ -787,6 +831,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{_pct(row['ramp_saving_camera'])}); {pc['frames']} frames, camera arm "
               f"{row['wall_s_camera_arm']:.0f} s wall; total {time.perf_counter() - t0:.0f} s",
               file=sys.stderr, flush=True)
+    if not rows:
+        print("error: no runs to summarise", file=sys.stderr)
+        return 2
     rows.sort(key=lambda r: r["seed"])
     s = summarise(rows)
     table = format_table(cfg, rows, s, args.camera_hz)
@@ -800,6 +847,9 @@ def main(argv: list[str] | None = None) -> int:
                       "drain_max_s": cfg.params["sim.drain_max_s"]},
          "summary": s, "wall_s": time.perf_counter() - t0}), indent=2))
     (args.out / "table.md").write_text(table)
+    if args.from_runs:
+        with runs.open("w") as fh:
+            fh.writelines(json.dumps(_jsonable(r)) + "\n" for r in rows)
     print(table)
     print(f"wrote {args.out}/runs.jsonl, summary.json, table.md in "
           f"{time.perf_counter() - t0:.0f} s", file=sys.stderr)

@@ -110,3 +110,22 @@ def test_a_second_pole_upstream_sees_what_the_site_camera_cannot(tmp_path):
     assert upstream and all(b["recall"] >= 0.6 for b in upstream), upstream
     with pytest.raises(ValueError, match="camera ids must differ"):
         run_camera_arm(cfg, SEED, camera_rate_hz=RATE_HZ, prepared=prep, extra_cameras=[cfg])
+
+
+def test_the_table_is_rebuilt_from_saved_runs_and_a_bad_row_is_refused(tmp_path, capsys):
+    from sim.camera_arm import main
+
+    short = [a for s in ("sim.warmup_s=20", "sim.window_s=20", "sim.drain_max_s=10")
+             for a in ("--set", s)]
+    assert main(["--seeds", "1", *short, "--out", str(tmp_path / "a")]) == 0
+    table = (tmp_path / "a" / "table.md").read_text()
+    runs = tmp_path / "a" / "runs.jsonl"
+    assert main([*short, "--from-runs", str(runs), "--from-runs", str(runs),
+                 "--out", str(tmp_path / "b")]) == 0
+    # the same table but for the wall time of the summary itself, which the table omits
+    assert (tmp_path / "b" / "table.md").read_text() == table
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text(runs.read_text() + '{"seed": 2}\n')
+    capsys.readouterr()
+    assert main([*short, "--from-runs", str(bad), "--out", str(tmp_path / "c")]) == 2
+    assert f"{bad}:2: not a camera-arm run row" in capsys.readouterr().err
