@@ -1,6 +1,7 @@
 """The camera-fed guided arm (sim/camera_arm.py) on a short real run: SUMO, rendered frames, the
 committed detector, tracker, fusion, OBU binding by position and guidance in one process."""
 
+import json
 import math
 
 import pytest
@@ -124,6 +125,15 @@ def test_the_table_is_rebuilt_from_saved_runs_and_a_bad_row_is_refused(tmp_path,
                  "--out", str(tmp_path / "b")]) == 0
     # the same table but for the wall time of the summary itself, which the table omits
     assert (tmp_path / "b" / "table.md").read_text() == table
+    # two seeds in two processes: seed 1 as the single process ran it
+    assert main(["--seeds", "2", "--jobs", "2", *short, "--out", str(tmp_path / "j")]) == 0
+    pooled = [json.loads(line)
+              for line in (tmp_path / "j" / "runs.jsonl").read_text().splitlines()]
+    single = json.loads(runs.read_text())
+    assert [r["seed"] for r in pooled] == [1, 2]
+    # (equal but for the order fuel is summed over vehicles, which follows string hashing)
+    for arm in ("baseline", "truth", "camera"):
+        assert pooled[0][arm]["fuel_g"] == pytest.approx(single[arm]["fuel_g"], rel=1e-12), arm
     bad = tmp_path / "bad.jsonl"
     bad.write_text(runs.read_text() + '{"seed": 2}\n')
     capsys.readouterr()
