@@ -256,6 +256,15 @@ class _Accuracy:
         }
 
 
+def camera_ids(cfg: Config, extra_cameras: Sequence[Config] = ()) -> list[str]:
+    """The ids of the site camera and the extra poles; ValueError if two are the same (fusion
+    tells cameras apart by id)."""
+    ids = [c.site_values["camera.id"] for c in (cfg, *extra_cameras)]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"camera ids must differ: {ids}")
+    return ids
+
+
 def run_camera_arm(cfg: Config, seed: int, *, camera_rate_hz: float = CAMERA_RATE_HZ,
                    prepared: PreparedRun | None = None, weights: str | None = None,
                    effects: Any = None,
@@ -279,9 +288,7 @@ def run_camera_arm(cfg: Config, seed: int, *, camera_rate_hz: float = CAMERA_RAT
     torch.set_num_threads(1)
     wall0, cpu0 = time.perf_counter(), time.process_time()
     p = cfg.params
-    ids = [c.site_values["camera.id"] for c in (cfg, *extra_cameras)]
-    if len(set(ids)) != len(ids):
-        raise ValueError(f"camera ids must differ: {ids}")
+    ids = camera_ids(cfg, extra_cameras)
     scene = RoadScene.from_site(cfg.site)
     cams = []
     for k, c in enumerate((cfg, *extra_cameras)):
@@ -689,7 +696,8 @@ def _nan_for_none(x: Any) -> Any:
 
 
 def _load_runs(files: Sequence[Path]) -> list[dict[str, Any]]:
-    """Rows of runs.jsonl files (JSON's nulls back to NaN), one per seed, the first kept."""
+    """Rows of runs.jsonl files (JSON's nulls back to NaN), one per seed (the first kept), in
+    seed order."""
     rows: dict[int, dict[str, Any]] = {}
     for f in files:
         for n, line in enumerate(f.read_text().splitlines(), 1):
@@ -702,7 +710,7 @@ def _load_runs(files: Sequence[Path]) -> list[dict[str, Any]]:
             except (ValueError, KeyError, TypeError) as err:
                 raise ValueError(f"{f}:{n}: not a camera-arm run row ({err})") from None
             rows.setdefault(seed, row)
-    return list(rows.values())
+    return [rows[seed] for seed in sorted(rows)]
 
 
 def _seed_job(job: tuple[Config, int, float, str | None, Sequence[Config]]) -> dict[str, Any]:
@@ -712,7 +720,7 @@ def _seed_job(job: tuple[Config, int, float, str | None, Sequence[Config]]) -> d
 
 def _run_seeds(cfg: Config, seeds: Sequence[int], camera_hz: float, weights: str | None,
                extra: Sequence[Config], jobs: int, max_wall_min: float | None, t0: float):
-    """The seeds' rows as each finishes: in this process one after the other, or in a pool of
+    """The seeds' rows in seed order: in this process one after the other, or in a pool of
     jobs processes; with max_wall_min no seed starts after that much wall time."""
     def in_budget(done: int) -> bool:
         if max_wall_min is None or done == 0 or time.perf_counter() - t0 <= 60.0 * max_wall_min:
@@ -790,12 +798,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = config.load(overrides=overrides + list(args.overrides))
         extra = [config.with_camera(cfg, f) for f in args.extra_cameras]
+        ids = camera_ids(cfg, extra)
     except (OSError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
-        return 2
-    ids = [cfg.site_values["camera.id"], *(c.site_values["camera.id"] for c in extra)]
-    if len(set(ids)) != len(ids):
-        print(f"error: camera ids must differ: {ids}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
@@ -809,32 +814,33 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     rows = []
     t0 = time.perf_counter()
+    runs = args.out / "runs.jsonl"
     if args.from_runs:
         try:
             rows = _load_runs(args.from_runs)
         except (OSError, ValueError) as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
-        ids = rows[0]["camera"]["perception"].get("camera_ids", ids) if rows else ids
-    runs = args.out / "runs.jsonl"
-    if not args.from_runs:
+        if rows:
+            ids = rows[0]["camera"]["perception"].get("camera_ids", ids)
+        with runs.open("w") as fh:
+            fh.writelines(json.dumps(_jsonable(r)) + "\n" for r in rows)
+    else:
         runs.write_text("")
-    for row in (() if args.from_runs else _run_seeds(cfg, seeds, args.camera_hz, args.weights,
-                                                     extra, args.jobs, args.max_wall_min, t0)):
-        seed = row["seed"]
-        rows.append(row)
-        with runs.open("a") as fh:
-            fh.write(json.dumps(_jsonable(row)) + "\n")
-        pc = row["camera"]["perception"]
-        print(f"seed {seed}: saving truth {_pct(row['saving_truth'])}, camera "
-              f"{_pct(row['saving_camera'])} (ramp {_pct(row['ramp_saving_truth'])} / "
-              f"{_pct(row['ramp_saving_camera'])}); {pc['frames']} frames, camera arm "
-              f"{row['wall_s_camera_arm']:.0f} s wall; total {time.perf_counter() - t0:.0f} s",
-              file=sys.stderr, flush=True)
+        for row in _run_seeds(cfg, seeds, args.camera_hz, args.weights, extra, args.jobs,
+                              args.max_wall_min, t0):
+            rows.append(row)
+            with runs.open("a") as fh:
+                fh.write(json.dumps(_jsonable(row)) + "\n")
+            pc = row["camera"]["perception"]
+            print(f"seed {row['seed']}: saving truth {_pct(row['saving_truth'])}, camera "
+                  f"{_pct(row['saving_camera'])} (ramp {_pct(row['ramp_saving_truth'])} / "
+                  f"{_pct(row['ramp_saving_camera'])}); {pc['frames']} frames, camera arm "
+                  f"{row['wall_s_camera_arm']:.0f} s wall; total {time.perf_counter() - t0:.0f} s",
+                  file=sys.stderr, flush=True)
     if not rows:
         print("error: no runs to summarise", file=sys.stderr)
         return 2
-    rows.sort(key=lambda r: r["seed"])
     s = summarise(rows)
     table = format_table(cfg, rows, s, args.camera_hz)
     (args.out / "summary.json").write_text(json.dumps(_jsonable(
@@ -847,9 +853,6 @@ def main(argv: list[str] | None = None) -> int:
                       "drain_max_s": cfg.params["sim.drain_max_s"]},
          "summary": s, "wall_s": time.perf_counter() - t0}), indent=2))
     (args.out / "table.md").write_text(table)
-    if args.from_runs:
-        with runs.open("w") as fh:
-            fh.writelines(json.dumps(_jsonable(r)) + "\n" for r in rows)
     print(table)
     print(f"wrote {args.out}/runs.jsonl, summary.json, table.md in "
           f"{time.perf_counter() - t0:.0f} s", file=sys.stderr)

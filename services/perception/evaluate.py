@@ -62,6 +62,14 @@ LEAD_IN_S = 60.0
 LEAD_IN_HZ = 5.0
 
 
+def _tracker_params(variant: dict) -> tuple[TrackerParams, bool]:
+    """A variant's tracker parameters and whether it undoes the sway (its one key that is not
+    a TrackerParams field)."""
+    params = dict(variant)
+    stabilize = bool(params.pop("stabilize", False))
+    return TrackerParams(**params), stabilize
+
+
 def variant_settings(paper_threshold: float | None = None,
                      default_params: dict[str, float] | None = None) -> dict[str, dict]:
     """Each variant's TrackerParams fields (low_score is its detector threshold). By default
@@ -146,10 +154,10 @@ def score_sequence(frames: list[Any], dets: list[Detections], variant: dict, pip
     from services.perception.camera import apply_homography
 
     road_from_image, roadmap, camera_xy = pipeline_bits
-    params = dict(variant)
-    if not params.pop("stabilize", False) or sway is None:
+    params, stabilize = _tracker_params(variant)
+    if not stabilize or sway is None:
         sway = np.zeros((len(frames), 2))
-    tracker = Tracker(TrackerParams(**params))
+    tracker = Tracker(params)
     gt_rows: dict[int, list] = {}
     tr_rows: dict[int, list] = {}
     pos_err: list[float] = []
@@ -269,8 +277,7 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
     cfg = config.load()
     base = CameraSetup.from_site_values(cfg.site_values).camera
     variants = variant_settings(paper_threshold, default_params)
-    thresholds = {name: TrackerParams(**{k: x for k, x in v.items() if k != "stabilize"}
-                                      ).low_score for name, v in variants.items()}
+    thresholds = {name: _tracker_params(v)[0].low_score for name, v in variants.items()}
     # the detector runs once at the lowest threshold; each variant's tracker drops what scores
     # below its own low_score
     detector = Detector(weights, score_threshold=min(thresholds.values()))
