@@ -254,6 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
                + "; eval denoise: the denoising modes on synthetic and real trajectories"
                + "; eval tracking: the camera pipeline against rendered ground truth"
                + "; eval footage: the camera pipeline on the real highway videos"
+               + "; eval site-folds: a site fine-tune cross-fitted on its clip's count lines"
                + "; train perception: train the detector and embedding networks"
                + "; train site: fine-tune the detector on a site's own unlabelled video"
                + "; sim camera: guidance fed from the rendered camera against ground truth")
@@ -352,6 +353,10 @@ def main(argv: list[str] | None = None) -> int:
         from services.perception import footage
 
         return int(footage.main(argv[2:]) or 0)
+    if argv[:2] == ["eval", "site-folds"]:
+        from services.perception import sitefolds
+
+        return int(sitefolds.main(argv[2:]) or 0)
     if argv[:2] == ["sim", "camera"]:
         from sim import camera_arm
 

@@ -39,6 +39,10 @@ def test_real_cctv_clip_gives_vehicle_like_tracks_and_nothing_in_the_overlay(tmp
             assert not (x2 <= OVERLAY[2] and y2 <= OVERLAY[3])
     assert np.median(list(lengths.values())) >= 15
     assert min(pl.boxes) >= BootstrapParams().warmup_frames  # no labels before the background
+    # and the foreground that is not a kept box is returned as unsure, outside the overlay too
+    unsure = [b for bs in pl.unsure.values() for b in bs]
+    assert len(unsure) >= 100
+    assert all(not (x2 <= OVERLAY[2] and y2 <= OVERLAY[3]) for x1, y1, x2, y2 in unsure)
     png = contact_sheet(images, pl.boxes, tmp_path / "sheet.png", columns=3)
     assert png.stat().st_size > 20_000
 
@@ -74,3 +78,27 @@ def test_rendered_clip_pseudo_labels_agree_with_ground_truth():
     # most pseudo-labels are on a real vehicle (loosely: a blob box is not a tight box)
     assert tp + fp > 200
     assert tp / (tp + fp) >= 0.7, (tp, fp)
+
+
+def test_size_model_fits_the_perspective_and_flags_groups_of_touching_vehicles():
+    from services.perception.bootstrap import size_model
+
+    rng = np.random.default_rng(3)
+    n = 400
+    y2 = rng.uniform(40, 240, n)
+    w = (0.22 * y2 + 4.0) * rng.normal(1.0, 0.08, n)
+    h = (0.18 * y2 + 2.5) * rng.normal(1.0, 0.08, n)
+    group = rng.random(n) < 0.15
+    w[group] *= 2.2  # two cars side by side
+    x1 = rng.uniform(0, 100, n)
+    boxes = np.column_stack([x1, y2 - h, x1 + w, y2])
+    m = size_model(boxes)
+    assert m is not None
+    assert m.width[0] == pytest.approx(0.22, rel=0.05)
+    assert m.height[0] == pytest.approx(0.18, rel=0.05)
+    big = m.ratio(boxes).max(axis=1) > 1.6
+    assert big[group].mean() > 0.95 and big[~group].mean() < 0.02
+    # too few boxes, or sizes that shrink down the image, are no perspective
+    assert size_model(boxes[:20]) is None
+    flipped = np.column_stack([x1, 240 - y2, x1 + w, 240 - y2 + h])
+    assert size_model(flipped) is None

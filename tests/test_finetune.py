@@ -88,6 +88,44 @@ def test_pseudo_label_dataset_has_upscaled_frames_labels_inside_and_matching_pai
 
 
 @needs_clip
+def test_unsure_foreground_is_dont_care_and_not_a_kept_box(clip_part, site_ds):
+    from services.perception.bootstrap import UNSURE_IOU
+    from services.perception.core import iou_xyxy
+
+    frames, pl = clip_part
+    # a busy motorway: groups of touching cars, short and still tracks
+    assert sum(len(v) for v in pl.unsure.values()) >= 50
+    for k, boxes in pl.unsure.items():
+        kept = np.array([r[1:] for r in pl.boxes.get(k, [])]).reshape(-1, 4)
+        if len(kept):
+            assert iou_xyxy(np.array(boxes), kept).max() < UNSURE_IOU, k
+    ds = Dataset.from_pseudo_labels(frames, pl.boxes, width_px=640, unsure=pl.unsure)
+    extra = ds.labels[ds.labels[:, 1] == -1]
+    kept_frames = {int(f) for f in site_ds.labels[:, 0]}
+    assert len(extra) >= 50
+    assert (extra[:, 6] == 0.0).all()  # 'don't care', never a positive or an identity
+    # the positives are the same with or without them
+    assert (ds.labels[ds.labels[:, 1] != -1] == site_ds.labels).all()
+    assert {int(f) for f in ds.labels[:, 0]} >= kept_frames
+
+
+def test_a_dont_care_box_over_a_vehicle_keeps_that_vehicles_centre():
+    from services.perception.train import _heat_target
+
+    boxes = np.array([[40.0, 40.0, 72.0, 64.0],    # a vehicle
+                      [20.0, 20.0, 120.0, 90.0],   # a blob over it and its neighbours
+                      [150.0, 20.0, 200.0, 60.0]])  # unsure foreground elsewhere
+    positive = np.array([True, False, False])
+    heat, weight = _heat_target(boxes, positive, ~positive, (32, 64), 4, 1)
+    r, c = np.unravel_index(np.argmax(heat[0]), heat[0].shape)
+    assert heat[0, r, c] == 1.0 and weight[0, r, c] == 1.0
+    assert weight[0, r - 1:r + 2, c - 1:c + 2].min() == 1.0
+    assert weight[0, 6, 6] == 0.0  # the rest of the blob is 'don't care'
+    assert weight[0, 10, 45] == 0.0  # and so is the other unsure box
+    assert weight[0, 28, 10] == 1.0  # the road is background
+
+
+@needs_clip
 def test_fine_tune_from_the_committed_weights_is_reproducible(site_ds):
     tcfg = dataclasses.replace(finetune.FINETUNE, steps=4, warmup_steps=2, seed=3)
     init = WEIGHTS_DIR / WEIGHTS_FILE

@@ -158,7 +158,7 @@ def test_tracking_evaluation_scores_every_variant(tmp_path):
         assert np.isfinite(s["pos_err_median_m"]), name
     # the offset that makes the contact point a front bumper is about a car length
     assert 2.0 < res["variants"]["default"]["point_offset_m"] < 6.0
-    assert (tmp_path / "table.md").read_text().count("| default") == 3
+    assert (tmp_path / "table.md").read_text().count("| default") == len(VARIANTS) - 1
     assert (tmp_path / "metrics.json").is_file()
 
 
@@ -182,11 +182,21 @@ def test_real_cctv_clip_gives_crossing_tracks_and_a_contact_sheet(tmp_path):
             break
         cv2.imwrite(str(short / f"{i:06d}.png"), img)
     cap.release()
-    r = run_clip(short, Detector(), CLIPS[name]["mask"], 25.0, sheet=tmp_path / "s.png")
+    from services.perception.crossings import reference_for
+
+    r = run_clip(short, Detector(), CLIPS[name]["mask"], 25.0, sheet=tmp_path / "s.png",
+                 reference=reference_for(name), heldout_from=75, scans=tmp_path / "scans")
     assert r["frames"] == 150
     assert r["tracks_crossing"] >= 3
     assert r["pseudo_label_tracks"] >= 3
     assert (tmp_path / "s.png").stat().st_size > 10_000
+    # the hand-counted crossings of those 150 frames, and the tracks' on the same lines
+    whole, late = r["count_lines"]["whole_clip"], r["count_lines"]["heldout"]
+    assert whole["totals"]["counted"] == 15 and whole["through"]["vehicles"] == 6, whole
+    assert whole["totals"]["matched"] >= 12, whole  # the rendered-only weights find most
+    assert late["totals"]["counted"] < whole["totals"]["counted"]
+    assert len(r["line_scans"]) == 5  # where the lines are, and one scan per line
+    assert all(Path(p).stat().st_size > 10_000 for p in r["line_scans"])
 
 
 @pytest.mark.shared_data

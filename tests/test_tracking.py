@@ -114,6 +114,47 @@ def test_one_frame_false_positives_never_become_tracks():
     assert m["FP"] == 0 and m["IDSW"] == 0
 
 
+def test_a_second_box_on_a_tracked_car_is_not_a_new_vehicle():
+    """A detector that sometimes puts a second, shifted box on a car (a real clip's vans and
+    lorries): with the birth rule one id per car, without it extra ids."""
+    gt, frames = _scene(4)
+    rng = np.random.default_rng(1)
+    doubled = []
+    for det in frames:
+        n = len(det.boxes)
+        extra = rng.random(n) < 0.3
+        h = (det.boxes[extra, 3] - det.boxes[extra, 1])[:, None]
+        box2 = det.boxes[extra] + np.array([0.15, 0.1, 0.15, 0.1]) * h  # IoU about 0.7
+        e2 = det.embeddings[extra] + rng.normal(0, 0.3, (int(extra.sum()), 32))
+        e2 /= np.linalg.norm(e2, axis=1, keepdims=True)
+        doubled.append(Detections(np.vstack([det.boxes, box2]),
+                                  np.append(det.scores, rng.uniform(0.6, 1.0, extra.sum())),
+                                  np.zeros(n + int(extra.sum()), dtype=int),
+                                  np.vstack([det.embeddings, e2.astype(np.float32)])))
+    frames_range = range(1, len(frames) + 1)
+    out, tr = _run("default", doubled)
+    m = evaluate(gt, out, frames_range)
+    out_all, tr_all = _run("default", doubled, birth_max_iou=1.0)
+    m_all = evaluate(gt, out_all, frames_range)
+    assert tr.counters.duplicate_births > 100 and tr_all.counters.duplicate_births == 0
+    # without the rule the second boxes become vehicles of their own; with it, at most one
+    assert m["tracker_ids"] <= m["gt_ids"] + 1 and m["IDSW"] <= 1
+    assert m_all["tracker_ids"] >= m["tracker_ids"] + 3
+    assert m_all["FP"] > 3 * m["FP"]
+
+
+def test_cars_side_by_side_still_get_a_track_each():
+    # two cars abreast, boxes touching (IoU 0): both start tracks in the same frame
+    e = np.eye(2, 32, dtype=np.float32)
+    tr = Tracker(TrackerParams())
+    for k in range(4):
+        box = np.array([[100.0, 50.0 + k, 140.0, 80.0 + k], [140.0, 50.0 + k, 180.0, 80.0 + k]])
+        out = tr.update(Detections(box, np.array([0.9, 0.9]), np.zeros(2, dtype=int), e),
+                        k / 25.0)
+    assert sorted(t.track_id for t in out) == [1, 2]
+    assert tr.counters.duplicate_births == 0
+
+
 def test_contact_point_is_the_bottom_centre_and_centre_is_the_middle():
     det = Detections(np.array([[100.0, 50.0, 140.0, 80.0]]), np.array([0.9]),
                      np.array([0]), np.ones((1, 4), dtype=np.float32) / 2.0)

@@ -7,7 +7,15 @@ only what behaves like a vehicle is kept: a track seen for at least ``min_track_
 box moved at least ``min_travel_px`` overall; and of its boxes only those near the track's
 running median size (a blob merged with a neighbour's is not a label). The surviving boxes,
 frame by frame, are the pseudo-labels the detector is fine-tuned on for that site
-(services/perception/train.py).
+(services/perception/train.py). Every other foreground blob (a group of touching vehicles, a
+track too short or too still to keep, a box dropped for its size) is returned as *unsure*: the
+fine-tune treats it as 'don't care', neither a vehicle nor background, so that vehicles the
+labeller could not box one by one are not taught as background (an option of the fine-tune:
+`rampguide train site --unsure`). With ``max_size_ratio`` set, a kept box much larger than a
+vehicle where it stands (the site's perspective, fitted to the kept boxes themselves) is a group
+of touching vehicles that the tracker followed as one, and is unsure too. Neither counted the
+CCTV clip's vehicles better than the plain labels (docs/PERCEPTION.md), so both are off by
+default.
 
 What this cannot do, and the fine-tuned detector then inherits: vehicles that stand still
 (they melt into the background), two vehicles whose blobs touch (one box for both, until they
@@ -24,7 +32,8 @@ import numpy as np
 
 from services.perception.core import Detections, Tracker, TrackerParams
 
-__all__ = ["BootstrapParams", "PseudoLabels", "colour_embedding", "pseudo_label"]
+__all__ = ["BootstrapParams", "PseudoLabels", "SizeModel", "colour_embedding", "pseudo_label",
+           "size_model"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,6 +51,11 @@ class BootstrapParams:
     max_size_jump: float = 1.8  # a box's area may differ from its track's running median by this
     close_px: int = 7  # gaps inside one vehicle's blob closed up to this size
     mask_boxes: tuple[tuple[int, int, int, int], ...] = ()
+    # a kept box wider or taller than this many times a vehicle's size where it stands (the
+    # site's perspective, fitted to the kept boxes: size_model) is a group of touching vehicles
+    # and becomes unsure; 0 (the default) keeps every box. 1.6 was tried on the CCTV clip and
+    # did not count its vehicles better (docs/PERCEPTION.md)
+    max_size_ratio: float = 0.0
 
 
 def colour_embedding(image: np.ndarray, boxes: np.ndarray, bins: int = 8) -> np.ndarray:
@@ -63,13 +77,16 @@ def colour_embedding(image: np.ndarray, boxes: np.ndarray, bins: int = 8) -> np.
 
 @dataclasses.dataclass
 class PseudoLabels:
-    """frame index -> [(track id, x1, y1, x2, y2)] of the kept tracks; and what was dropped."""
+    """frame index -> [(track id, x1, y1, x2, y2)] of the kept tracks; frame index ->
+    [(x1, y1, x2, y2)] of the unsure foreground (blobs that are not a kept box); and counts."""
 
     boxes: dict[int, list[tuple[int, float, float, float, float]]]
     frames: int
     tracks_kept: int
     tracks_dropped: int
     blobs: int
+    unsure: dict[int, list[tuple[float, float, float, float]]] = dataclasses.field(
+        default_factory=dict)
 
     def mot_rows(self) -> list[str]:
         """MOTChallenge lines (1-based frames, left, top, width, height, conf 1)."""
@@ -108,8 +125,9 @@ def pseudo_label(frames: Iterable[np.ndarray], params: BootstrapParams | None = 
     sub = cv2.createBackgroundSubtractorMOG2(history=p.history, varThreshold=p.var_threshold,
                                              detectShadows=True)
     tracker = Tracker(TrackerParams(appearance_weight=0.3, max_cost=0.8, min_hits=1,
-                                    max_lost_s=0.4, min_similarity=0.3))
+                                    max_lost_s=0.4, min_similarity=0.3, birth_max_iou=1.0))
     seen: dict[int, list[tuple[int, np.ndarray]]] = {}
+    blobs_of: dict[int, np.ndarray] = {}
     n_frames = blobs_total = 0
     for k, image in enumerate(frames):
         n_frames += 1
@@ -118,6 +136,7 @@ def pseudo_label(frames: Iterable[np.ndarray], params: BootstrapParams | None = 
             continue
         boxes = _blobs(fg, p)
         blobs_total += len(boxes)
+        blobs_of[k] = boxes
         det = Detections(boxes, np.ones(len(boxes)), np.zeros(len(boxes), dtype=int),
                          colour_embedding(image, boxes))
         for tr in tracker.update(det, k / fps):
@@ -132,7 +151,83 @@ def pseudo_label(frames: Iterable[np.ndarray], params: BootstrapParams | None = 
                 out.setdefault(k, []).append((tid, *map(float, b)))
         else:
             dropped += 1
-    return PseudoLabels(out, n_frames, kept, dropped, blobs_total)
+    unsure: dict[int, list[tuple[float, float, float, float]]] = {}
+    if p.max_size_ratio > 0:
+        model = size_model([r[1:] for rows in out.values() for r in rows])
+        if model is not None:
+            for k in list(out):
+                rows = out[k]
+                ratio = model.ratio(np.array([r[1:] for r in rows], dtype=float))
+                big = ratio.max(axis=1) > p.max_size_ratio
+                out[k] = [r for r, b in zip(rows, big, strict=True) if not b]
+                if not out[k]:
+                    del out[k]
+                # a group's box stays unsure even where its blob matches it
+                unsure.setdefault(k, []).extend(tuple(r[1:]) for r, b in zip(rows, big,
+                                                                             strict=True) if b)
+    for k, blobs in blobs_of.items():
+        labels = np.array([r[1:] for r in out.get(k, [])], dtype=float).reshape(-1, 4)
+        for b in blobs:
+            if not len(labels) or _iou(b, labels).max() < UNSURE_IOU:
+                unsure.setdefault(k, []).append(tuple(map(float, b)))
+    return PseudoLabels(out, n_frames, kept, dropped, blobs_total, unsure)
+
+
+UNSURE_IOU = 0.5  # a blob overlapping a kept box this much is that box, not unsure foreground
+
+
+@dataclasses.dataclass(frozen=True)
+class SizeModel:
+    """A vehicle's box size against the image row of its bottom edge: on a flat road seen by
+    a camera without roll, both grow linearly with the row's distance below the horizon. w(y)
+    = a_w y + b_w, h(y) = a_h y + b_h."""
+
+    width: tuple[float, float]
+    height: tuple[float, float]
+
+    def ratio(self, boxes: np.ndarray) -> np.ndarray:
+        """(n, 2): each box's width and height over the model's at its bottom row."""
+        y = boxes[:, 3]
+        w = np.maximum(self.width[0] * y + self.width[1], 1.0)
+        h = np.maximum(self.height[0] * y + self.height[1], 1.0)
+        return np.column_stack([(boxes[:, 2] - boxes[:, 0]) / w, (boxes[:, 3] - boxes[:, 1]) / h])
+
+
+def size_model(boxes, min_boxes: int = 50, rounds: int = 5, band: float = 0.3
+               ) -> SizeModel | None:
+    """Fit SizeModel to boxes (x1, y1, x2, y2), most of them single vehicles: a line fitted by
+    least squares, refitted on the boxes within +-band of it, rounds times (groups and
+    fragments fall out). None when there are too few boxes or the fit is not a perspective
+    (sizes must grow down the image)."""
+    b = np.asarray(list(boxes), dtype=float).reshape(-1, 4)
+    if len(b) < min_boxes:
+        return None
+    a = np.column_stack([b[:, 3], np.ones(len(b))])
+    fits = []
+    for v in (b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]):
+        keep = np.ones(len(b), dtype=bool)
+        c = np.zeros(2)
+        for _ in range(rounds):
+            if keep.sum() < min_boxes // 2:
+                return None
+            c = np.linalg.lstsq(a[keep], v[keep], rcond=None)[0]
+            r = v / np.maximum(a @ c, 1e-6)
+            keep = (r > 1 - band) & (r < 1 + band)
+        if c[0] <= 0:
+            return None
+        fits.append((float(c[0]), float(c[1])))
+    return SizeModel(fits[0], fits[1])
+
+
+def _iou(box: np.ndarray, others: np.ndarray) -> np.ndarray:
+    x1 = np.maximum(box[0], others[:, 0])
+    y1 = np.maximum(box[1], others[:, 1])
+    x2 = np.minimum(box[2], others[:, 2])
+    y2 = np.minimum(box[3], others[:, 3])
+    inter = (x2 - x1).clip(0) * (y2 - y1).clip(0)
+    area = (box[2] - box[0]) * (box[3] - box[1])
+    areas = (others[:, 2] - others[:, 0]) * (others[:, 3] - others[:, 1])
+    return inter / np.maximum(area + areas - inter, 1e-9)
 
 
 def _steady(obs: list[tuple[int, np.ndarray]], p: BootstrapParams

@@ -93,6 +93,9 @@ class TrackerParams:
     min_hits: matches before a track is reported.
     embedding_momentum: weight of the track's old embedding in its running average.
     position_point: "contact" (bottom centre) or "centre".
+    birth_max_iou: default mode, a confident detection no track took starts a track only if it
+        overlaps no track matched in the same frame by this much or more (a second box on a
+        vehicle already tracked is not a new vehicle); 1.0 lets every one start a track.
     """
 
     mode: str = "default"
@@ -107,6 +110,7 @@ class TrackerParams:
     embedding_momentum: float = 0.8
     position_point: str = "contact"
     smooth_point: bool = True
+    birth_max_iou: float = 0.5
 
     def __post_init__(self) -> None:
         if self.mode not in TRACKER_MODES:
@@ -114,7 +118,7 @@ class TrackerParams:
         if self.position_point not in ("contact", "centre"):
             raise ValueError(f"position_point {self.position_point!r}: 'contact' or 'centre'")
         for name in ("min_similarity", "high_score", "low_score", "appearance_weight",
-                     "max_cost", "min_iou_second", "embedding_momentum"):
+                     "max_cost", "min_iou_second", "embedding_momentum", "birth_max_iou"):
             v = getattr(self, name)
             if not (0.0 <= v <= 1.0):
                 raise ValueError(f"{name} must be in [0, 1], not {v}")
@@ -215,6 +219,7 @@ class TrackerCounters:
     new_tracks: int = 0
     ended_tracks: int = 0
     second_pass_matches: int = 0
+    duplicate_births: int = 0  # confident boxes on a vehicle already matched, not a new track
     rejected_frames: int = 0  # frames going back in time or with malformed arrays
 
 
@@ -347,10 +352,19 @@ class Tracker:
                     matched.append(tr)
                     taken.add(rest[c])
                     self.counters.second_pass_matches += 1
-        # a confident detection no track took starts a (tentative) track
-        for i in high.tolist():
-            if i not in used:
-                matched.append(self._new(det, i, t_s, with_kf=True))
+        # a confident detection no track took starts a (tentative) track, unless it is a
+        # second box on a vehicle matched in this frame or just given a track (the most
+        # confident of such boxes first)
+        boxes = [tr.box for tr in matched]
+        for i in sorted((i for i in high.tolist() if i not in used),
+                        key=lambda i: -float(det.scores[i])):
+            if boxes and p.birth_max_iou < 1.0 and float(
+                    iou_xyxy(det.boxes[i:i + 1], np.array(boxes)).max()) >= p.birth_max_iou:
+                self.counters.duplicate_births += 1
+                continue
+            tr = self._new(det, i, t_s, with_kf=True)
+            matched.append(tr)
+            boxes.append(tr.box)
         return matched
 
     # ---------------------------------------------------------------- helpers

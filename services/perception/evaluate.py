@@ -57,6 +57,8 @@ VARIANTS = {
     "default": dict(mode="default", position_point="contact", stabilize=True),
     "default-centre": dict(mode="default", position_point="centre", stabilize=True),
     "default-unstabilised": dict(mode="default", position_point="contact", stabilize=False),
+    "default-every-birth": dict(mode="default", position_point="contact", stabilize=True,
+                                birth_max_iou=1.0),
 }
 LEAD_IN_S = 60.0
 LEAD_IN_HZ = 5.0

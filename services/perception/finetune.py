@@ -3,10 +3,14 @@
     python -m services.perception.finetune --clip VIDEO [--out DIR] [--init WEIGHTS]
         [--steps N] [--minutes M] [--seed S]
 
-The clip is split in time: its first TRAIN_SHARE of frames are pseudo-labelled (background
-subtraction and the tracker's temporal consistency, services/perception/bootstrap.py) and the
-detector is fine-tuned on them from --init (by default the committed weights); the rest is held
-out. On the held-out frames, before and after fine-tuning, are reported:
+The clip is split in time: a held-out part (--heldout FIRST:LAST, by default the last
+1 - TRAIN_SHARE of the frames) and, --buffer-frames on either side of it, a gap; the rest is
+pseudo-labelled (background subtraction and the tracker's temporal consistency,
+services/perception/bootstrap.py; each part on its own) and the detector is fine-tuned on it
+from --init (by default the committed weights). With --unsure, foreground the labeller could
+not box vehicle by vehicle is 'don't care' in training rather than background; with
+--max-size-ratio R, so are labels R times a vehicle's size where they stand (groups). On the
+held-out frames, before and after fine-tuning, are reported:
 
 * the detector's precision and recall at IoU 0.5 against the pseudo-labels of those frames.
   Pseudo-labels are NOT ground truth: they miss vehicles that stand still or whose blobs
@@ -104,9 +108,54 @@ def split_index(n_frames: int, share: float = TRAIN_SHARE) -> int:
     return int(round(n_frames * share))
 
 
+def training_segments(n_frames: int, heldout: tuple[int, int], buffer_frames: int = 0
+                      ) -> list[tuple[int, int]]:
+    """The parts of a clip trained on (half-open frame ranges): all but the held-out frames
+    (first, last) and buffer_frames on either side of them (a vehicle seen in training frames
+    just before the held-out part would otherwise be half trained on)."""
+    first, last = heldout
+    if not 0 <= first <= last < n_frames or buffer_frames < 0:
+        raise ValueError(f"held-out frames {first}-{last} (buffer {buffer_frames}) do not fit "
+                         f"a clip of {n_frames} frames")
+    segs = [(0, max(first - buffer_frames, 0)), (min(last + 1 + buffer_frames, n_frames),
+                                                 n_frames)]
+    return [(a, b) for a, b in segs if b > a]
+
+
+def pseudo_label_segments(frames: Sequence[np.ndarray], segments: Sequence[tuple[int, int]],
+                          params: BootstrapParams, fps: float):
+    """Pseudo-labels of each segment on its own (its own background model), in clip frame
+    numbers, track ids kept apart by segment: (boxes, unsure, kept, dropped)."""
+    boxes: dict[int, list] = {}
+    unsure: dict[int, list] = {}
+    kept = dropped = 0
+    for i, (a, b) in enumerate(segments):
+        pl = pseudo_label(iter(frames[a:b]), params, fps=fps)
+        for k, rows in pl.boxes.items():
+            boxes[k + a] = [(tid + SEGMENT_ID_STRIDE * i, *box) for tid, *box in rows]
+        for k, rows in pl.unsure.items():
+            unsure[k + a] = list(rows)
+        kept += pl.tracks_kept
+        dropped += pl.tracks_dropped
+    return boxes, unsure, kept, dropped
+
+
+SEGMENT_ID_STRIDE = 1_000_000
+
+
+def _window_arg(text: str) -> tuple[int, int]:
+    try:
+        a, b = (int(v) for v in text.split(":"))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected FIRST:LAST (frames)") from err
+    return a, b
+
+
 def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
-                   table: Mapping[int, np.ndarray], first: int, fps: float) -> dict[str, Any]:
-    """Scores of one weights file on frames[first:] against the pseudo-label table (frame ->
+                   table: Mapping[int, np.ndarray], first: int, fps: float,
+                   last: int | None = None) -> dict[str, Any]:
+    """Scores of one weights file on frames[first:last + 1] (last: by default the clip's
+    last frame) against the pseudo-label table (frame ->
     rows of pseudo_label_table: id, x1, y1, x2, y2, visibility; visibility 0 is 'don't care');
     and the tracker run on those frames alone."""
     from services.perception.core import Detections, Tracker, TrackerParams
@@ -118,7 +167,8 @@ def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
     lengths: dict[int, int] = {}
     boxes_seen = 0
     cpu = []
-    for k in range(first, len(frames)):
+    end = len(frames) if last is None else last + 1
+    for k in range(first, end):
         image = frames[k]
         big = upscale_frame(image, TRAIN_WIDTH_PX)
         c0 = time.process_time()
@@ -152,7 +202,7 @@ def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
         return {"precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1),
                 "true_positives": tp, "false_positives": fp, "false_negatives": fn}
 
-    n = len(frames) - first
+    n = end - first
     return {
         "weights": str(weights),
         "frames": n,
@@ -223,6 +273,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mask", type=_mask_arg, action="append", default=None,
                     help="X1,Y1,X2,Y2 region the pseudo-labeller ignores (text overlay); "
                          "repeatable (default: known clips' own, else none)")
+    ap.add_argument("--heldout", type=_window_arg, default=None, metavar="FIRST:LAST",
+                    help="frames held out of training and scored (default: the last "
+                         f"{1 - TRAIN_SHARE:.0%} of the clip)")
+    ap.add_argument("--buffer-frames", type=int, default=0,
+                    help="frames on either side of the held-out part also left out of "
+                         "training (default 0)")
+    ap.add_argument("--max-size-ratio", type=float, default=BootstrapParams.max_size_ratio,
+                    help="a pseudo-label this many times a vehicle's size where it stands is a "
+                         "group and 'don't care' (e.g. 1.6; default "
+                         f"{BootstrapParams.max_size_ratio:g}: keep all)")
+    ap.add_argument("--unsure", action="store_true",
+                    help="the foreground the labeller could not box is 'don't care' in "
+                         "training (default: background)")
     ap.add_argument("--max-frames", type=int, default=None,
                     help="use only the first N frames of the clip (quick checks)")
     args = ap.parse_args(argv)
@@ -253,28 +316,37 @@ def main(argv: list[str] | None = None) -> int:
         frames, fps = read_clip(clip, fps, args.max_frames)
     except ClipError as err:
         return _error(str(err))
-    params = BootstrapParams(mask_boxes=mask)
+    if args.max_size_ratio < 0:
+        return _error("--max-size-ratio must be >= 0")
+    params = BootstrapParams(mask_boxes=mask, max_size_ratio=args.max_size_ratio)
     if len(frames) < MIN_FRAMES:
         return _error(f"{clip}: {len(frames)} readable frames, at least {MIN_FRAMES} needed")
     n = len(frames)
-    split = split_index(n)
-    log(f"{clip}: {n} frames at {fps:g} fps; frames 0-{split - 1} for pseudo-labels and "
-        f"training, {split}-{n - 1} ({n - split} frames) held out")
-    pl_train = pseudo_label(iter(frames[:split]), params, fps=fps)
+    h0, h1 = args.heldout if args.heldout is not None else (split_index(n), n - 1)
+    try:
+        segments = training_segments(n, (h0, h1), args.buffer_frames)
+    except ValueError as err:
+        return _error(f"{clip}: {err}")
+    allowed = [any(a <= k < b for a, b in segments) for k in range(n)]
+    log(f"{clip}: {n} frames at {fps:g} fps; frames "
+        + ", ".join(f"{a}-{b - 1}" for a, b in segments)
+        + f" for pseudo-labels and training, {h0}-{h1} ({h1 - h0 + 1} frames) held out")
+    boxes, unsure, kept, dropped = pseudo_label_segments(frames, segments, params, fps)
     pl_all = pseudo_label(iter(frames), params, fps=fps)
-    reference = pseudo_label_table(pl_all.boxes, n)  # only frames >= split are scored
-    ds = Dataset.from_pseudo_labels(frames[:split], pl_train.boxes, width_px=TRAIN_WIDTH_PX)
+    reference = pseudo_label_table(pl_all.boxes, n)  # only the held-out frames are scored
+    ds = Dataset.from_pseudo_labels(frames, boxes, width_px=TRAIN_WIDTH_PX,
+                                    unsure=unsure if args.unsure else None, allowed=allowed)
     n_pos = int((ds.labels[:, 6] > 0.5).sum())
-    log(f"pseudo-labels (training part): {pl_train.tracks_kept} tracks kept, "
-        f"{pl_train.tracks_dropped} dropped; dataset {len(ds.frames)} frames "
+    log(f"pseudo-labels (training part): {kept} tracks kept, "
+        f"{dropped} dropped; dataset {len(ds.frames)} frames "
         f"({ds.frames.shape[2]}x{ds.frames.shape[1]}), {len(ds.pairs)} pairs, {n_pos} boxes, "
         f"{len(ds.labels) - n_pos} don't-care; {time.perf_counter() - t_start:.0f} s")
     if len(ds.pairs) == 0 or n_pos == 0:
         return _error(f"{clip}: no pseudo-labels in the training part (no moving vehicles?)")
-    ref_counts = _reference_counts(reference, split, n)
+    ref_counts = _reference_counts(reference, h0, h1 + 1)
 
     log("scoring the initial weights on the held-out part")
-    before = heldout_scores(init, frames, reference, split, fps)
+    before = heldout_scores(init, frames, reference, h0, fps, h1)
     tcfg = dataclasses.replace(FINETUNE, steps=args.steps, seed=args.seed)
     log(f"fine-tuning {tcfg.steps} steps of {tcfg.pairs_per_batch} frame pairs from {init} "
         f"(lr {tcfg.lr:g}), at most {args.minutes:g} min, {tcfg.threads} thread")
@@ -286,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     save_model(res.model, weights)
     export_torchscript(res.model, out / TORCHSCRIPT_FILE)
     log("scoring the fine-tuned weights on the held-out part")
-    after = heldout_scores(weights, frames, reference, split, fps)
+    after = heldout_scores(weights, frames, reference, h0, fps, h1)
 
     last = res.history[-50:]
     report = {
@@ -294,16 +366,17 @@ def main(argv: list[str] | None = None) -> int:
                                                      else sys.argv[1:]),
         "torch": torch.__version__,
         "clip": str(clip), "fps": fps, "frames": n, "mask_boxes": [list(m) for m in mask],
-        "train_frames": [0, split - 1], "heldout_frames": [split, n - 1],
-        "heldout_frame_count": n - split,
+        "train_frames": [[a, b - 1] for a, b in segments], "heldout_frames": [h0, h1],
+        "heldout_frame_count": h1 - h0 + 1, "buffer_frames": args.buffer_frames,
         "note": "precision and recall are against pseudo-labels (background subtraction and "
                 "tracking), not ground truth: vehicles they miss count as false alarms, their "
                 "loose blob boxes as misses",
         "init": str(init),
         "bootstrap_params": dataclasses.asdict(params),
-        "pseudo_labels_train": {"tracks_kept": pl_train.tracks_kept,
-                                "tracks_dropped": pl_train.tracks_dropped,
-                                "labelled_frames": len(pl_train.boxes)},
+        "pseudo_labels_train": {"tracks_kept": kept, "tracks_dropped": dropped,
+                                "labelled_frames": len(boxes),
+                                "unsure_boxes": sum(len(v) for v in unsure.values()),
+                                "unsure_dont_care": args.unsure},
         "pseudo_labels_heldout": ref_counts,
         "dataset": {"frames": len(ds.frames), "pairs": len(ds.pairs), "boxes": n_pos,
                     "dont_care": len(ds.labels) - n_pos,
@@ -320,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     (out / REPORT_FILE).write_text(json.dumps(report, indent=1) + "\n")
 
-    log(f"held-out part: frames {split}-{n - 1} ({n - split} frames; pseudo-labels there: "
+    log(f"held-out part: frames {h0}-{h1} ({h1 - h0 + 1} frames; pseudo-labels there: "
         f"{ref_counts['boxes']} boxes, {ref_counts['tracks']} tracks, "
         f"{ref_counts['tracks_crossing']} of >= {MIN_CROSSING_FRAMES} frames)")
     log("detector vs pseudo-labels (NOT ground truth), IoU 0.5, score >= "

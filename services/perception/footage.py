@@ -6,6 +6,14 @@ vehicle crossing the view, and the same for the background-subtraction pseudo-la
 site-bootstrapping path (services/perception/bootstrap.py) as an independent count. A contact
 sheet PNG shows frames with boxes and ids, so identity switches can be counted by eye.
 
+Where services/perception/reference/ has hand-counted crossings of a clip (the CCTV clip has
+them), the tracks are scored on its count lines (services/perception/crossings.py): how many
+of the vehicles that cross both lines of their carriageway are carried by one track from line
+to line, split between tracks, or missed; and per line, crossings matched, missed, doubled and
+false. --heldout-from F scores the frames from F on as well (a site fine-tune's held-out part).
+--line-scans DIR draws each line's scan (the image the counts were read from) with the counted
+crossings marked on the left and the tracks' on the right.
+
 The clips are 320x240; the detector was trained on 640x360 renders, so frames are upscaled to
 the training width first (boxes are mapped back). The CCTV clip's text overlay (top left) is
 masked for the pseudo-labels.
@@ -14,6 +22,7 @@ masked for the pseudo-labels.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -21,8 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
+from services.perception import crossings as xing
 from services.perception.bootstrap import BootstrapParams, pseudo_label
-from services.perception.contact_sheet import contact_sheet
+from services.perception.contact_sheet import colour_of, contact_sheet
 from services.perception.core import Detections, Tracker, TrackerParams
 from services.perception.sources import open_source
 from services.perception.train import SITE_WIDTH_PX, upscale_frame
@@ -51,7 +61,9 @@ class _Scaled:
 
 
 def run_clip(path: Path, detector, mask=(), fps: float | None = None,
-             sheet: Path | None = None, sheet_frames: int = 12) -> dict:
+             sheet: Path | None = None, sheet_frames: int = 12,
+             reference: xing.Reference | None = None, heldout_from: int | None = None,
+             scans: Path | None = None) -> dict:
     src = open_source(str(path), fps=fps)
     det = _Scaled(detector)
     tracker = Tracker(TrackerParams())
@@ -89,6 +101,16 @@ def run_clip(path: Path, detector, mask=(), fps: float | None = None,
         "cpu_ms_per_frame_median": float(np.median(cpu) * 1e3) if cpu else 0.0,
         "source_counters": src.counters.__dict__,
     }
+    if reference is not None:
+        got = xing.track_crossings(rows, reference.lines)
+        out["count_lines"] = {"reference": reference.source,
+                              "whole_clip": xing.score(reference, got, frames=len(frames)),
+                              "crossings": got}
+        if heldout_from is not None:
+            out["count_lines"]["heldout"] = xing.score(
+                reference, got, frames=len(frames), window=(heldout_from, len(frames) - 1))
+        if scans is not None:
+            out["line_scans"] = draw_line_scans(frames, reference, got, scans)
     if sheet is not None and frames:
         picks = np.linspace(len(frames) * 0.1, len(frames) - 1, sheet_frames).astype(int)
         # consecutive pairs, so an id switch shows as a changed number on the same car
@@ -98,6 +120,80 @@ def run_clip(path: Path, detector, mask=(), fps: float | None = None,
                       title=f"{path.name}: tracker ids (pairs of frames 5 apart)")
         out["contact_sheet"] = str(sheet)
     return out
+
+
+def draw_line_scans(frames, reference: xing.Reference, got, folder: Path,
+                    chunk: int = 250) -> list[str]:
+    """A frame with the count lines drawn (the red dot: where the lane marking crosses), then
+    one PNG per count line: its scan (time down, 2 px per frame, 3 px per pixel of the line)
+    in columns of `chunk` frames; counted crossings ticked in black on the left with their
+    vehicle id, the tracks' crossings in their track colour on the right."""
+    import cv2
+
+    folder.mkdir(parents=True, exist_ok=True)
+    # where the lines are: drawn on a frame from the middle of the clip, twice the size
+    view = cv2.resize(frames[len(frames) // 2], None, fx=2, fy=2,
+                      interpolation=cv2.INTER_CUBIC)
+    for name, line in reference.lines.items():
+        a = tuple(int(round(2 * v)) for v in line.p0)
+        b = tuple(int(round(2 * v)) for v in line.p1)
+        cv2.line(view, a, b, (0, 255, 255), 2)
+        split = tuple(int(round(2 * (p + line.split * (q - p))))
+                      for p, q in zip(line.p0, line.p1, strict=True))
+        cv2.circle(view, split, 4, (0, 0, 255), -1)
+        cv2.putText(view, name, (a[0] + 4, a[1] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                    (0, 255, 255), 1)
+    path = folder / f"{reference.clip.rsplit('.', 1)[0]}_count_lines.png"
+    cv2.imwrite(str(path), view)
+    written = [str(path)]
+    for name, line in reference.lines.items():
+        scan = xing.line_scan(frames, line)
+        n = scan.shape[1]
+        sx, sy, left, right = 3, 2, 64, 44
+        cols = []
+        for c0 in range(0, len(frames), chunk):
+            part = scan[c0:c0 + chunk]
+            img = cv2.resize(part, (n * sx, len(part) * sy), interpolation=cv2.INTER_NEAREST)
+            panel = np.full((chunk * sy, left + n * sx + right, 3), 255, np.uint8)
+            panel[:img.shape[0], left:left + img.shape[1]] = img
+            for t in range(c0, c0 + chunk, 50):
+                cv2.putText(panel, str(t), (2, (t - c0) * sy + 4), cv2.FONT_HERSHEY_PLAIN, 0.7,
+                            (120, 120, 120), 1)
+            for c in reference.crossings():
+                if c.line == name and c0 <= c.frame < c0 + chunk:
+                    y = int(round((c.frame - c0) * sy))
+                    cv2.line(panel, (left - 8, y), (left - 1, y), (0, 0, 0), 2)
+                    cv2.putText(panel, c.who, (left - 30, y + 4), cv2.FONT_HERSHEY_PLAIN, 0.7,
+                                (0, 0, 0), 1)
+            for g in got:
+                if g.line == name and c0 <= g.frame < c0 + chunk:
+                    y = int(round((g.frame - c0) * sy))
+                    x = left + n * sx
+                    colour = colour_of(int(g.who))
+                    cv2.line(panel, (x + 1, y), (x + 8, y), colour, 2)
+                    cv2.putText(panel, g.who, (x + 10, y + 4), cv2.FONT_HERSHEY_PLAIN, 0.7,
+                                colour, 1)
+            cols.append(panel)
+            cols.append(np.full((chunk * sy, 6, 3), 160, np.uint8))
+        path = folder / f"{reference.clip.rsplit('.', 1)[0]}_{name}.png"
+        cv2.imwrite(str(path), np.hstack(cols[:-1]))
+        written.append(str(path))
+    return written
+
+
+def _plain(obj):
+    if dataclasses.is_dataclass(obj):
+        return dataclasses.asdict(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON")
+
+
+def _count_summary(s: dict) -> str:
+    t, v = s["totals"], s["through"]
+    return (f"{v['vehicles']} vehicles cross both count lines of their carriageway: "
+            f"{v['one_track']} carried by one track, {v['split']} split between tracks, "
+            f"{v['missed']} missed at a line; line crossings {t['matched']} of {t['counted']} "
+            f"found, {t['doubles']} doubled, {t['false']} false; "
+            f"{t['tracks_on_two_vehicles']} track(s) jumped from one vehicle to another")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,6 +206,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--weights", default=None)
     ap.add_argument("--video-dir", type=Path, default=VIDEO)
     ap.add_argument("--out", type=Path, default=Path("out/eval/footage"))
+    ap.add_argument("--heldout-from", type=int, default=None, metavar="FRAME",
+                    help="also score the count lines from this frame on (a site fine-tune's "
+                         "held-out part: its site.json says heldout_frames)")
+    ap.add_argument("--line-scans", type=Path, default=None, metavar="DIR",
+                    help="draw each count line's scan with the counted and tracked crossings")
+    ap.add_argument("--clip", action="append", default=None, choices=sorted(CLIPS),
+                    help="run only this clip (repeatable; default all)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     try:
@@ -119,21 +222,35 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     results = []
-    for name, spec in CLIPS.items():
+    for name in args.clip or CLIPS:
+        spec = CLIPS[name]
         path = args.video_dir / name
         if not path.is_file():
             print(f"error: {path}: no such clip", file=sys.stderr)
             return 2
+        try:
+            ref = xing.reference_for(name)
+        except xing.ReferenceError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
         r = run_clip(path, detector, spec["mask"], spec["fps"],
-                     sheet=args.out / f"{path.stem}_sheet.png")
+                     sheet=args.out / f"{path.stem}_sheet.png", reference=ref,
+                     heldout_from=args.heldout_from, scans=args.line_scans)
         results.append(r)
         print(f"{name}: {r['frames']} frames, {r['tracks']} tracks ({r['tracks_crossing']} of "
               f"at least {MIN_CROSSING_FRAMES} frames), median length "
               f"{r['track_length_median_frames']:.0f} frames, {r['boxes_per_frame']:.1f} boxes "
               f"per frame; pseudo-labels {r['pseudo_label_tracks']} tracks; "
               f"{r['cpu_ms_per_frame_median']:.1f} ms CPU per frame; sheet {r['contact_sheet']}")
+        if "count_lines" in r:
+            c = r["count_lines"]
+            print(f"  count lines, whole clip (hand-counted, {c['reference']}): "
+                  f"{_count_summary(c['whole_clip'])}")
+            if "heldout" in c:
+                print(f"  count lines, frames {args.heldout_from} on: "
+                      f"{_count_summary(c['heldout'])}")
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "footage.json").write_text(json.dumps(results, indent=2))
+    (args.out / "footage.json").write_text(json.dumps(results, indent=2, default=_plain))
     return 0
 
 

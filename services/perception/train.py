@@ -187,7 +187,9 @@ class Dataset:
     def from_pseudo_labels(cls, frames: Sequence[np.ndarray],
                            boxes: Mapping[int, Sequence[Sequence[float]]], *,
                            width_px: int = SITE_WIDTH_PX, pair_every: int = 2,
-                           max_gap_frames: int = 3) -> Dataset:
+                           max_gap_frames: int = 3,
+                           unsure: Mapping[int, Sequence[Sequence[float]]] | None = None,
+                           allowed: Sequence[bool] | None = None) -> Dataset:
         """From a fixed camera's frames (frames[k] is frame k of the clip, as read) and
         pseudo-labels of them (services/perception/bootstrap.py: PseudoLabels.boxes, frame index
         -> rows of track id, x1, y1, x2, y2 in the frame's pixels).
@@ -199,7 +201,10 @@ class Dataset:
         interpolated from the neighbouring frames is a 'don't care' row (visibility 0: neither
         positive nor negative, and not used by the identity loss), so that a vehicle known to be
         there is not taught as background. Ids are the track ids: one id is one vehicle over
-        the whole clip, so both frames of a pair name it alike.
+        the whole clip, so both frames of a pair name it alike. unsure (PseudoLabels.unsure,
+        frame -> boxes x1, y1, x2, y2) are more 'don't care' rows, with id -1: foreground the
+        labeller could not box one vehicle at a time. allowed (one flag per frame): only
+        frames flagged are used (a held-out part in the middle of a clip is left out).
 
         Pairs: from the first labelled frame on, every pair_every frames, frame i with frame
         i + 1, i + 2, ..., i + max_gap_frames in turn (within the frames given). Only frames in
@@ -210,10 +215,13 @@ class Dataset:
         table = pseudo_label_table(boxes, n)
         labelled = sorted(k for k in boxes if 0 <= k < n and len(boxes[k]))
         pairs_src: list[tuple[int, int]] = []
+        ok = [True] * n if allowed is None else [bool(v) for v in allowed]
+        if len(ok) != n:
+            raise ValueError(f"allowed has {len(ok)} flags for {n} frames")
         if labelled:
             for j, a in enumerate(range(labelled[0], n, pair_every)):
                 b = a + 1 + j % max_gap_frames
-                if b < n:
+                if b < n and ok[a] and ok[b]:
                     pairs_src.append((a, b))
         used = sorted({k for pr in pairs_src for k in pr})
         where = {k: i for i, k in enumerate(used)}
@@ -221,6 +229,10 @@ class Dataset:
         for k in used:
             img = upscale_frame(frames[k], width_px)
             images.append(img)
+            extra = np.asarray((unsure or {}).get(k, ()), dtype=np.float64).reshape(-1, 4)
+            if len(extra):
+                for box in to_detector_px(extra, frames[k].shape[:2], img.shape[:2]):
+                    rows.append([where[k], -1.0, *box, 0.0, 1.0])
             t = table.get(k)
             if t is None or not len(t):
                 continue
@@ -613,6 +625,9 @@ def _heat_target(boxes: np.ndarray, positive: np.ndarray, ignored: np.ndarray,
     cols = np.arange(w, dtype=np.float32)[None, :]
     for box in boxes[positive]:
         (r, c), _, _ = _centre_target(box, stride, hw)
+        # a 'don't care' box over a known vehicle (a pseudo-labeller's blob of a group) does not
+        # unteach that vehicle's centre
+        weight[0, max(r - 1, 0):r + 2, max(c - 1, 0):c + 2] = 1.0
         bw, bh = (box[2] - box[0]) / stride, (box[3] - box[1]) / stride
         # The bump's spread grows with the box (CenterNet's size-adaptive radius, simplified).
         sx, sy = max(0.5, 0.15 * bw), max(0.5, 0.15 * bh)

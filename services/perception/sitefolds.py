@@ -1,0 +1,185 @@
+"""`rampguide eval site-folds`: how well does a site fine-tune count the vehicles of its own
+camera on footage it was not trained on?
+
+    python -m services.perception.sitefolds --clip VIDEO [--folds K] [--buffer-frames B]
+        [--steps N] [--minutes M] [--seed S] [--jobs J] [--out DIR] [train site options]
+
+A site fine-tune (`rampguide train site`) learns from the site's own unlabelled video, so
+scoring it on the frames it trained on says little. This cross-fits it: the clip is cut into
+K equal parts in time; for each part, the detector is fine-tuned on the rest of the clip (less
+--buffer-frames on either side of the part, so that a vehicle half seen in training is not
+scored) and the tracker, run on the whole clip with those weights, is scored on the part's
+count-line crossings (services/perception/crossings.py, against the clip's hand-counted
+reference). The parts' counts are summed: every counted crossing is scored by weights that never
+saw its frames. A vehicle whose two crossings fall in different parts is scored at each line
+but not as a vehicle carried from line to line.
+
+The initial weights (--init, by default the committed rendered-only ones) are scored on the same
+parts for comparison. Written to --out: fold-K/ (each fold's weights and site.json), folds.json
+and folds.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from services.perception import crossings as xing
+from services.perception.footage import CLIPS, run_clip
+from services.perception.model import WEIGHTS_DIR, WEIGHTS_FILE
+from services.perception.train import ROOT
+
+__all__ = ["add_scores", "fold_windows", "main"]
+
+COUNT_KEYS = ("counted", "matched", "missed", "track_crossings", "doubles", "false",
+              "tracks_on_two_vehicles")
+THROUGH_KEYS = ("vehicles", "one_track", "split", "missed")
+
+
+def fold_windows(n_frames: int, folds: int) -> list[tuple[int, int]]:
+    """K consecutive (first, last) frame ranges covering the clip."""
+    if folds < 2 or n_frames < folds:
+        raise ValueError(f"{folds} folds of a clip of {n_frames} frames: need 2 <= K <= frames")
+    edges = [round(i * n_frames / folds) for i in range(folds + 1)]
+    return [(edges[i], edges[i + 1] - 1) for i in range(folds)]
+
+
+def add_scores(scores: list[dict[str, Any]]) -> dict[str, Any]:
+    """Sum the count-line scores of disjoint windows (crossings.score results)."""
+    totals = {k: sum(s["totals"][k] for s in scores) for k in COUNT_KEYS}
+    through = {k: sum(s["through"][k] for s in scores) for k in THROUGH_KEYS}
+    vehicles: dict[str, str] = {}
+    for s in scores:
+        vehicles.update(s["vehicles"])
+    return {"totals": totals, "through": through, "vehicles": vehicles}
+
+
+def _score_weights(weights: Path, clip: Path, ref: xing.Reference,
+                   windows: list[tuple[int, int]]) -> list[dict[str, Any]]:
+    """The tracker on the whole clip with these weights, scored on each window."""
+    import torch
+
+    from services.perception.core import TrackerParams
+    from services.perception.model import Detector
+
+    torch.set_num_threads(1)
+    spec = CLIPS.get(clip.name, {})
+    detector = Detector(weights, score_threshold=TrackerParams().low_score)
+    r = run_clip(clip, detector, spec.get("mask", ()), spec.get("fps"), reference=ref)
+    got = r["count_lines"]["crossings"]
+    return [xing.score(ref, got, frames=r["frames"], window=w) for w in windows]
+
+
+def _line(name: str, s: dict[str, Any]) -> str:
+    t, v = s["totals"], s["through"]
+    return (f"| {name} | {v['vehicles']} | {v['one_track']} | {v['split']} | {v['missed']} | "
+            f"{t['matched']} / {t['counted']} | {t['doubles']} | {t['false']} | "
+            f"{t['tracks_on_two_vehicles']} |")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="rampguide eval site-folds",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--clip", type=Path, required=True)
+    ap.add_argument("--folds", type=int, default=3)
+    ap.add_argument("--buffer-frames", type=int, default=50)
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--minutes", type=float, default=15.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--init", type=Path, default=WEIGHTS_DIR / WEIGHTS_FILE)
+    ap.add_argument("--jobs", type=int, default=1, help="folds fine-tuned at once (one core "
+                                                        "each)")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="default out/perception-site/<clip stem>-folds")
+    ap.add_argument("--reuse", action="store_true",
+                    help="keep the folds' weights already in --out and only score them "
+                         "(after a change to the count reference, say)")
+    args, extra = ap.parse_known_args(argv)
+    clip: Path = args.clip
+    if not clip.is_file():
+        print(f"error: {clip}: no such clip", file=sys.stderr)
+        return 2
+    try:
+        ref = xing.reference_for(clip.name)
+    except xing.ReferenceError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if ref is None:
+        print(f"error: {clip.name}: no count reference in {xing.REFERENCE_DIR}",
+              file=sys.stderr)
+        return 2
+    if args.jobs < 1 or args.buffer_frames < 0:
+        print("error: --jobs must be >= 1 and --buffer-frames >= 0", file=sys.stderr)
+        return 2
+    try:
+        windows = fold_windows(ref.frames, args.folds)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    out: Path = args.out or ROOT / "out" / "perception-site" / f"{clip.stem}-folds"
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+
+    def fine_tune(i: int) -> int:
+        a, b = windows[i]
+        if args.reuse and (out / f"fold-{i}" / WEIGHTS_FILE).is_file():
+            return 0
+        cmd = [sys.executable, "-m", "services.perception.finetune", "--clip", str(clip),
+               "--heldout", f"{a}:{b}", "--buffer-frames", str(args.buffer_frames),
+               "--steps", str(args.steps), "--minutes", str(args.minutes),
+               "--seed", str(args.seed), "--init", str(args.init),
+               "--out", str(out / f"fold-{i}"), *extra]
+        with open(out / f"fold-{i}.log", "w") as log:
+            return subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
+                                  check=False).returncode
+
+    print(f"{clip.name}: {args.folds} folds {windows}, buffer {args.buffer_frames} frames; "
+          f"fine-tuning {args.jobs} at a time (logs in {out})", flush=True)
+    with ThreadPoolExecutor(args.jobs) as pool:
+        codes = list(pool.map(fine_tune, range(args.folds)))
+    if any(codes):
+        bad = [i for i, c in enumerate(codes) if c]
+        print(f"error: fine-tune of fold(s) {bad} failed: see {out}/fold-N.log",
+              file=sys.stderr)
+        return 2
+    print(f"fine-tuned in {time.perf_counter() - t0:.0f} s; scoring", flush=True)
+
+    def fold_score(i: int) -> dict[str, Any]:
+        return _score_weights(out / f"fold-{i}" / WEIGHTS_FILE, clip, ref, [windows[i]])[0]
+
+    with ThreadPoolExecutor(args.jobs) as pool:
+        tuned = list(pool.map(fold_score, range(args.folds)))
+    initial = _score_weights(args.init, clip, ref, windows)
+    result = {
+        "command": "rampguide eval site-folds " + " ".join(argv if argv is not None
+                                                          else sys.argv[1:]),
+        "clip": str(clip), "reference": ref.source, "windows": windows,
+        "buffer_frames": args.buffer_frames, "init": str(args.init),
+        "folds": [{"window": list(w), "fine_tuned": s, "initial": s0}
+                  for w, s, s0 in zip(windows, tuned, initial, strict=True)],
+        "fine_tuned": add_scores(tuned), "initial": add_scores(initial),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+    (out / "folds.json").write_text(json.dumps(result, indent=1, default=str) + "\n")
+    head = ("| weights | vehicles through both lines | one track | split | missed | "
+            "line crossings found | doubled | false | tracks on two vehicles |\n"
+            "|---|---|---|---|---|---|---|---|---|")
+    rows = [_line(f"fold {i} {w[0]}-{w[1]}, fine-tuned without it", s)
+            for i, (w, s) in enumerate(zip(windows, tuned, strict=True))]
+    rows.append(_line("**all folds, fine-tuned (held out)**", result["fine_tuned"]))
+    rows.append(_line(f"all folds, initial weights ({args.init.name})", result["initial"]))
+    table = head + "\n" + "\n".join(rows) + "\n"
+    (out / "folds.md").write_text(table)
+    print(table)
+    print(f"wrote {out / 'folds.json'}, {out / 'folds.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,85 @@
+"""Cross-fitted site fine-tunes (services/perception/sitefolds.py) and the held-out part of
+`rampguide train site` (--heldout, --buffer-frames)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.perception import finetune, sitefolds
+from services.perception.train import Dataset
+
+
+def test_fold_windows_cover_the_clip_in_order_without_overlap():
+    w = sitefolds.fold_windows(748, 3)
+    assert w == [(0, 248), (249, 498), (499, 747)]
+    covered = [k for a, b in w for k in range(a, b + 1)]
+    assert covered == list(range(748))
+    with pytest.raises(ValueError, match="folds"):
+        sitefolds.fold_windows(748, 1)
+
+
+def test_scores_of_disjoint_windows_add_up():
+    def s(counted, matched, one, vehicles):
+        return {"totals": {"counted": counted, "matched": matched, "missed": counted - matched,
+                           "track_crossings": matched, "doubles": 0, "false": 1,
+                           "tracks_on_two_vehicles": 0},
+                "through": {"vehicles": 2, "one_track": one, "split": 0, "missed": 2 - one},
+                "vehicles": vehicles}
+
+    total = sitefolds.add_scores([s(5, 4, 1, {"A": "one_track", "B": "missed"}),
+                                  s(3, 3, 2, {"C": "one_track", "D": "one_track"})])
+    assert total["totals"]["counted"] == 8 and total["totals"]["matched"] == 7
+    assert total["totals"]["false"] == 2
+    assert total["through"] == {"vehicles": 4, "one_track": 3, "split": 0, "missed": 1}
+    assert set(total["vehicles"]) == {"A", "B", "C", "D"}
+
+
+def test_training_segments_leave_out_the_heldout_part_and_its_buffer():
+    assert finetune.training_segments(748, (524, 747)) == [(0, 524)]
+    assert finetune.training_segments(748, (249, 498), 50) == [(0, 199), (549, 748)]
+    assert finetune.training_segments(748, (0, 248), 50) == [(299, 748)]
+    for bad in ((500, 400), (0, 748), (-1, 10)):
+        with pytest.raises(ValueError, match="do not fit"):
+            finetune.training_segments(748, bad)
+
+
+def test_a_dataset_keeps_only_pairs_of_allowed_frames():
+    frames = [np.full((24, 32, 3), 100, np.uint8) for _ in range(40)]
+    boxes = {k: [(1, 4.0 + k * 0.2, 4.0, 12.0 + k * 0.2, 10.0)] for k in range(40)}
+    allowed = [not 10 <= k < 30 for k in range(40)]
+    ds = Dataset.from_pseudo_labels(frames, boxes, width_px=64, allowed=allowed)
+    full = Dataset.from_pseudo_labels(frames, boxes, width_px=64)
+    assert 0 < len(ds.pairs) < len(full.pairs)
+    # every frame kept is an allowed one: the box's x tells which frame it came from
+    # (x1 = 4 + 0.2 k in the clip's pixels, 2 x1 + 0.5 in the detector's)
+    ks = np.round(((ds.labels[:, 2] - 0.5) / 2 - 4.0) / 0.2).astype(int)
+    assert len(set(ks)) == len(ds.frames)
+    assert all(allowed[k] for k in ks)
+    assert any(k > 30 for k in ks) and any(k < 10 for k in ks)
+    with pytest.raises(ValueError, match="flags"):
+        Dataset.from_pseudo_labels(frames, boxes, width_px=64, allowed=allowed[:5])
+
+
+def test_site_folds_command_errors_name_the_problem(tmp_path, capsys):
+    assert sitefolds.main(["--clip", str(tmp_path / "none.avi")]) == 2
+    assert "no such clip" in capsys.readouterr().err
+    clip = tmp_path / "other.avi"
+    clip.write_bytes(b"not a video")
+    assert sitefolds.main(["--clip", str(clip)]) == 2
+    assert "no count reference" in capsys.readouterr().err
+
+
+def test_train_site_rejects_a_heldout_part_outside_the_clip(tmp_path, capsys):
+    from pathlib import Path
+
+    clip = Path(__file__).resolve().parents[2] / "shared" / "data" / "video" / \
+        "highway_cctv_320x240_25fps.avi"
+    if not clip.is_file():
+        pytest.skip("the shared CCTV clip is absent")
+    code = finetune.main(["--clip", str(clip), "--max-frames", "120", "--heldout", "100:500",
+                          "--out", str(tmp_path)])
+    assert code == 2
+    assert "do not fit a clip of 120 frames" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        finetune.main(["--clip", str(clip), "--heldout", "abc"])
