@@ -98,6 +98,37 @@ def test_a_reborn_track_is_a_split_a_second_box_a_double_a_stray_a_false_crossin
     assert s["totals"]["missed"] == 0
 
 
+def test_windows_that_cut_a_clip_score_every_crossing_once():
+    """Consecutive windows of whole frames hold every crossing, fractional frames included:
+    their counts add up to the whole clip's (a stray crossing at 99.5 in neither would be
+    lost)."""
+    rows = merge(path(1, 20.0, 40, 80, 20, 100), path(2, 70.0, 100, 140, 80, 160),
+                 path(4, 40.0, 99.5, 139.5, 95, 145))  # a stray at 99.5 (near), 139.5 (far)
+    got = xing.track_crossings(rows, ref().lines)
+    assert any(g.frame == pytest.approx(99.5) for g in got)
+    whole = xing.score(ref(), got)
+    parts = [xing.score(ref(), got, window=w) for w in ((0, 99), (100, 199))]
+    for key in ("counted", "matched", "track_crossings", "doubles", "false"):
+        assert sum(p["totals"][key] for p in parts) == whole["totals"][key], key
+    assert whole["totals"]["false"] + whole["totals"]["doubles"] == 2
+
+
+def test_of_two_tracks_on_a_vehicle_the_one_seen_at_both_lines_is_matched():
+    # vehicle A: track 1 crosses both lines; track 3, a box of A seen at the near line only,
+    # crosses it a frame closer to the counted frame. Matching track 3 there would call A
+    # split; the track seen at both lines wins and track 3 is the double.
+    rows = merge(path(1, 20.0, 41, 81, 20, 100), path(3, 22.0, 40, 80, 30, 45))
+    s = xing.score(ref(), xing.track_crossings(rows, ref().lines))
+    assert s["vehicles"]["A"] == "one_track"
+    assert s["lines"]["near"]["doubles"] == 1
+
+
+def test_a_false_crossing_in_the_other_lane_is_not_a_double():
+    rows = merge(path(1, 20.0, 40, 80, 20, 100), path(9, 80.0, 42, 82, 30, 47))
+    s = xing.score(ref(), xing.track_crossings(rows, ref().lines))
+    assert s["lines"]["near"]["false"] == 1 and s["lines"]["near"]["doubles"] == 0
+
+
 def test_a_track_that_jumps_from_one_vehicle_to_the_next_is_counted():
     # track 1 follows A over the near line, then B over the far line (B's near crossing is
     # its own track 2)
@@ -128,8 +159,18 @@ def test_a_missed_line_and_the_window_and_margins():
     (lambda d: d["vehicles"].update(C=["nowhere", 3, 1]), "vehicles.C: no line 'nowhere'"),
     (lambda d: d["vehicles"].update(C=["near", 3, 7]), "vehicles.C: lane 7"),
     (lambda d: d["vehicles"].update(C=["near", 3]), "vehicles.C must be"),
-    (lambda d: d["lines"]["far"].update(split=1.5), "lines.far.lane1 must be"),
-    (lambda d: d["lines"]["far"].update(p0="ab"), "malformed"),
+    (lambda d: d["lines"]["far"].update(split=1.5), "lines.far.split must be in (0, 1)"),
+    (lambda d: d["lines"]["far"].update(lane1="left"), "lines.far.lane1 must be 'p0' or 'p1'"),
+    (lambda d: d["lines"]["far"].update(p0="ab"), "lines.far.p0 must be a point"),
+    (lambda d: d["lines"]["far"].update(p0=["1", 2]), "lines.far.p0 must be a number"),
+    (lambda d: d["lines"]["far"].update(p1=[0, 70]), "lines.far.p0 and p1 are the same"),
+    (lambda d: d.update(frames=0), "frames must be > 0"),
+    (lambda d: d["vehicles"].update(C=["near", 3, 1.9]), "vehicles.C: a lane must be an integer"),
+    (lambda d: d["vehicles"].update(C=["near", 3, 1, "near", 9, 1]), "crosses one line twice"),
+    (lambda d: d["vehicles"].update(C=["near", 30, 1, "far", 9, 1]), "in time order"),
+    (lambda d: (d["lines"].update(other={"carriageway": "d", "p0": [0, 0], "p1": [9, 0],
+                                         "split": 0.5, "lane1": "p0"}),
+                d["vehicles"].update(C=["near", 3, 1, "other", 9, 1])), "two carriageways"),
 ])
 def test_a_bad_reference_names_what_and_where(change, words):
     import copy
@@ -193,3 +234,36 @@ def test_the_counted_crossings_lie_on_streaks_of_the_real_clip():
         typical = float(np.median(per_frame))
         assert np.median(at) > 2.0 * typical, name
         assert np.mean(np.array(at) > typical) >= 0.9, name
+
+
+def test_a_malformed_reference_is_reported_and_the_clip_still_runs(tmp_path, monkeypatch,
+                                                                   capsys):
+    import json
+
+    import cv2
+
+    from services.perception import footage
+
+    videos = tmp_path / "video"
+    videos.mkdir()
+    writer = cv2.VideoWriter(str(videos / CCTV), cv2.VideoWriter_fourcc(*"MJPG"), 25.0,
+                             (320, 240))
+    for k in range(30):
+        img = np.full((240, 320, 3), 110, np.uint8)
+        cv2.rectangle(img, (150, 200 - 3 * k), (180, 220 - 3 * k), (30, 30, 200), -1)
+        writer.write(img)
+    writer.release()
+    refs = tmp_path / "reference"
+    refs.mkdir()
+    (refs / (Path(CCTV).stem + ".toml")).write_text('clip = "x"\nframes = "many"\n')
+    monkeypatch.setattr(xing, "REFERENCE_DIR", refs)
+    out = tmp_path / "out"
+    code = footage.main(["--video-dir", str(videos), "--clip", CCTV, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "frames must be an integer" in err and "runs without count lines" in err
+    report = json.loads((out / "footage.json").read_text())
+    assert len(report["bad_references"]) == 1 and str(refs) in report["bad_references"][0]
+    (clip,) = report["clips"]
+    assert clip["frames"] == 30 and "count_lines" not in clip
+    assert (out / (Path(CCTV).stem + "_sheet.png")).is_file()

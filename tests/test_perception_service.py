@@ -158,7 +158,8 @@ def test_tracking_evaluation_scores_every_variant(tmp_path):
         assert np.isfinite(s["pos_err_median_m"]), name
     # the offset that makes the contact point a front bumper is about a car length
     assert 2.0 < res["variants"]["default"]["point_offset_m"] < 6.0
-    assert (tmp_path / "table.md").read_text().count("| default") == len(VARIANTS) - 1
+    # default, default-centre, default-unstabilised, default-every-birth
+    assert (tmp_path / "table.md").read_text().count("| default") == 4
     assert (tmp_path / "metrics.json").is_file()
 
 
@@ -194,7 +195,9 @@ def test_real_cctv_clip_gives_crossing_tracks_and_a_contact_sheet(tmp_path):
     whole, late = r["count_lines"]["whole_clip"], r["count_lines"]["heldout"]
     assert whole["totals"]["counted"] == 15 and whole["through"]["vehicles"] == 6, whole
     assert whole["totals"]["matched"] >= 12, whole  # the rendered-only weights find most
-    assert late["totals"]["counted"] < whole["totals"]["counted"]
+    # from frame 75 to the end margin (141): R04, R05 and R06 at the far line, R06 and R07 at
+    # the near one, L02 and L03 (twice) on the left
+    assert late["totals"]["counted"] == 8, late
     assert len(r["line_scans"]) == 5  # where the lines are, and one scan per line
     assert all(Path(p).stat().st_size > 10_000 for p in r["line_scans"])
 

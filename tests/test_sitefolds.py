@@ -83,3 +83,34 @@ def test_train_site_rejects_a_heldout_part_outside_the_clip(tmp_path, capsys):
     assert "do not fit a clip of 120 frames" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         finetune.main(["--clip", str(clip), "--heldout", "abc"])
+
+
+def test_reuse_keeps_only_weights_that_held_out_the_same_frames(tmp_path):
+    import json
+
+    fold = tmp_path / "fold-1"
+    assert "no weights" in sitefolds.reusable(fold, (249, 498), 50)
+    fold.mkdir()
+    (fold / "perception.pt").write_bytes(b"weights")
+    (fold / "site.json").write_text(json.dumps({"heldout_frames": [249, 498],
+                                                "buffer_frames": 50}))
+    assert sitefolds.reusable(fold, (249, 498), 50) is None
+    assert "not [249, 498] with 20" in sitefolds.reusable(fold, (249, 498), 20)
+    assert "held out [249, 498]" in sitefolds.reusable(fold, (250, 499), 50)
+    (fold / "site.json").write_text("{")
+    assert "unreadable" in sitefolds.reusable(fold, (249, 498), 50)
+
+
+def test_site_folds_checks_the_options_it_passes_on_before_any_fold_starts(tmp_path, capsys):
+    from pathlib import Path
+
+    clip = Path(__file__).resolve().parents[2] / "shared" / "data" / "video" / \
+        "highway_cctv_320x240_25fps.avi"
+    if not clip.is_file():
+        pytest.skip("the shared CCTV clip is absent")
+    out = tmp_path / "folds"
+    assert sitefolds.main(["--clip", str(clip), "--out", str(out), "--no-such-option"]) == 2
+    assert "not options of `rampguide train site`" in capsys.readouterr().err
+    assert sitefolds.main(["--clip", str(clip), "--out", str(out), "--heldout", "0:10"]) == 2
+    assert "--heldout is set by site-folds" in capsys.readouterr().err
+    assert not out.exists()  # nothing was started

@@ -87,6 +87,9 @@ class PseudoLabels:
     blobs: int
     unsure: dict[int, list[tuple[float, float, float, float]]] = dataclasses.field(
         default_factory=dict)
+    # frame -> boxes (x1, y1, x2, y2) taken out of the labels as groups (max_size_ratio)
+    groups: dict[int, list[tuple[float, float, float, float]]] = dataclasses.field(
+        default_factory=dict)
 
     def mot_rows(self) -> list[str]:
         """MOTChallenge lines (1-based frames, left, top, width, height, conf 1)."""
@@ -152,6 +155,7 @@ def pseudo_label(frames: Iterable[np.ndarray], params: BootstrapParams | None = 
         else:
             dropped += 1
     unsure: dict[int, list[tuple[float, float, float, float]]] = {}
+    groups: dict[int, list[tuple[float, float, float, float]]] = {}
     if p.max_size_ratio > 0:
         model = size_model([r[1:] for rows in out.values() for r in rows])
         if model is not None:
@@ -162,15 +166,15 @@ def pseudo_label(frames: Iterable[np.ndarray], params: BootstrapParams | None = 
                 out[k] = [r for r, b in zip(rows, big, strict=True) if not b]
                 if not out[k]:
                     del out[k]
-                # a group's box stays unsure even where its blob matches it
-                unsure.setdefault(k, []).extend(tuple(r[1:]) for r, b in zip(rows, big,
-                                                                             strict=True) if b)
+                taken = [tuple(r[1:]) for r, b in zip(rows, big, strict=True) if b]
+                if taken:
+                    groups.setdefault(k, []).extend(taken)
     for k, blobs in blobs_of.items():
         labels = np.array([r[1:] for r in out.get(k, [])], dtype=float).reshape(-1, 4)
         for b in blobs:
             if not len(labels) or _iou(b, labels).max() < UNSURE_IOU:
                 unsure.setdefault(k, []).append(tuple(map(float, b)))
-    return PseudoLabels(out, n_frames, kept, dropped, blobs_total, unsure)
+    return PseudoLabels(out, n_frames, kept, dropped, blobs_total, unsure, groups)
 
 
 UNSURE_IOU = 0.5  # a blob overlapping a kept box this much is that box, not unsure foreground

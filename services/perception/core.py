@@ -117,8 +117,10 @@ class TrackerParams:
             raise ValueError(f"tracker mode {self.mode!r}: choose one of {TRACKER_MODES}")
         if self.position_point not in ("contact", "centre"):
             raise ValueError(f"position_point {self.position_point!r}: 'contact' or 'centre'")
+        if not 0.0 < self.birth_max_iou <= 1.0:
+            raise ValueError(f"birth_max_iou must be in (0, 1], not {self.birth_max_iou}")
         for name in ("min_similarity", "high_score", "low_score", "appearance_weight",
-                     "max_cost", "min_iou_second", "embedding_momentum", "birth_max_iou"):
+                     "max_cost", "min_iou_second", "embedding_momentum"):
             v = getattr(self, name)
             if not (0.0 <= v <= 1.0):
                 raise ValueError(f"{name} must be in [0, 1], not {v}")

@@ -111,39 +111,65 @@ class Reference:
                 raise ReferenceError(f"{source}: {where}{key} is missing")
             return mapping[key]
 
+        def number(value: Any, what: str, kind: type = float) -> Any:
+            # TOML gives ints and floats; a string, a bool or 1.9 for a lane is an error
+            if isinstance(value, bool) or not isinstance(value, int | float) or (
+                    kind is int and value != int(value)):
+                want = "an integer" if kind is int else "a number"
+                raise ReferenceError(f"{source}: {what} must be {want}, not {value!r}")
+            return kind(value)
+
+        def point(value: Any, what: str) -> tuple[float, float]:
+            if not isinstance(value, list | tuple) or len(value) != 2:
+                raise ReferenceError(f"{source}: {what} must be a point [x, y], not {value!r}")
+            return number(value[0], what), number(value[1], what)
+
         try:
-            frames = int(need(doc, "frames", ""))
-            fps = float(need(doc, "fps", ""))
+            frames = number(need(doc, "frames", ""), "frames", int)
+            if frames <= 0:
+                raise ReferenceError(f"{source}: frames must be > 0, not {frames}")
+            fps = number(need(doc, "fps", ""), "fps")
             clip = str(need(doc, "clip", ""))
             lines: dict[str, CountLine] = {}
             for name, spec in dict(need(doc, "lines", "")).items():
                 where = f"lines.{name}."
-                p0 = tuple(float(v) for v in need(spec, "p0", where))
-                p1 = tuple(float(v) for v in need(spec, "p1", where))
-                side = str(need(spec, "lane1", where))
-                split = float(need(spec, "split", where))
-                if len(p0) != 2 or len(p1) != 2 or p0 == p1:
-                    raise ReferenceError(f"{source}: {where}p0/p1 must be two distinct "
-                                         f"points [x, y]")
-                if side not in ("p0", "p1") or not 0.0 < split < 1.0:
-                    raise ReferenceError(f"{source}: {where}lane1 must be 'p0' or 'p1' and "
-                                         f"split in (0, 1)")
+                p0 = point(need(spec, "p0", where), where + "p0")
+                p1 = point(need(spec, "p1", where), where + "p1")
+                side = need(spec, "lane1", where)
+                split = number(need(spec, "split", where), where + "split")
+                if p0 == p1:
+                    raise ReferenceError(f"{source}: {where}p0 and p1 are the same point")
+                if side not in ("p0", "p1"):
+                    raise ReferenceError(f"{source}: {where}lane1 must be 'p0' or 'p1', not "
+                                         f"{side!r}")
+                if not 0.0 < split < 1.0:
+                    raise ReferenceError(f"{source}: {where}split must be in (0, 1), not "
+                                         f"{split:g}")
                 lines[name] = CountLine(name, str(need(spec, "carriageway", where)),
-                                        p0, p1, split, side == "p0")  # type: ignore[arg-type]
+                                        p0, p1, split, side == "p0")
             vehicles: dict[str, tuple[Crossing, ...]] = {}
             for vid, row in dict(need(doc, "vehicles", "")).items():
-                if not row or len(row) % 3:
-                    raise ReferenceError(f"{source}: vehicles.{vid} must be [line, frame, "
-                                         f"lane, ...]")
+                where = f"vehicles.{vid}"
+                if not isinstance(row, list) or not row or len(row) % 3:
+                    raise ReferenceError(f"{source}: {where} must be [line, frame, lane, ...]")
                 xs = []
                 for k in range(0, len(row), 3):
-                    line, frame, lane = str(row[k]), float(row[k + 1]), int(row[k + 2])
+                    line = str(row[k])
+                    frame = number(row[k + 1], f"{where}: a frame")
+                    lane = number(row[k + 2], f"{where}: a lane", int)
                     if line not in lines:
-                        raise ReferenceError(f"{source}: vehicles.{vid}: no line {line!r}")
+                        raise ReferenceError(f"{source}: {where}: no line {line!r}")
                     if lane not in (1, 2) or not 0 <= frame < frames:
-                        raise ReferenceError(f"{source}: vehicles.{vid}: lane {lane} / frame "
+                        raise ReferenceError(f"{source}: {where}: lane {lane} / frame "
                                              f"{frame:g} out of range")
-                    xs.append(Crossing(line, frame, lane, vid))
+                    xs.append(Crossing(line, frame, lane, str(vid)))
+                if len({c.line for c in xs}) != len(xs):
+                    raise ReferenceError(f"{source}: {where} crosses one line twice")
+                if len({lines[c.line].carriageway for c in xs}) != 1:
+                    raise ReferenceError(f"{source}: {where} crosses lines of two "
+                                         f"carriageways")
+                if any(b.frame <= a.frame for a, b in zip(xs, xs[1:], strict=False)):
+                    raise ReferenceError(f"{source}: {where}: crossings must be in time order")
                 vehicles[str(vid)] = tuple(xs)
         except (TypeError, ValueError, AttributeError) as err:
             if isinstance(err, ReferenceError):
@@ -155,9 +181,10 @@ class Reference:
         return [c for xs in self.vehicles.values() for c in xs]
 
 
-def reference_for(clip_name: str, directory: Path = REFERENCE_DIR) -> Reference | None:
-    """The count reference of a clip, by its file name, or None when there is none."""
-    path = directory / (Path(clip_name).stem + ".toml")
+def reference_for(clip_name: str, directory: Path | None = None) -> Reference | None:
+    """The count reference of a clip, by its file name (in REFERENCE_DIR by default), or None
+    when there is none."""
+    path = (REFERENCE_DIR if directory is None else directory) / (Path(clip_name).stem + ".toml")
     return Reference.load(path) if path.is_file() else None
 
 
@@ -213,7 +240,9 @@ def score(ref: Reference, got: Sequence[Crossing], gate_frames: float = GATE_FRA
     lo, hi = (0.0, float(n - 1)) if window is None else window
 
     def inside(f: float) -> bool:
-        return margin_frames <= f <= n - 1 - margin_frames and lo <= f <= hi
+        # a window of whole frames [lo, hi] holds the crossings from lo up to (not including)
+        # hi + 1, so that consecutive windows share none and miss none
+        return margin_frames <= f <= n - 1 - margin_frames and lo <= f < hi + 1
 
     matched: dict[tuple[str, str], str] = {}  # (vehicle, line) -> track id
     per_line: dict[str, dict[str, Any]] = {}
@@ -234,7 +263,9 @@ def score(ref: Reference, got: Sequence[Crossing], gate_frames: float = GATE_FRA
         for j, g in enumerate(g_all):
             if j in hit_g or not inside(g.frame):
                 continue
-            if any(abs(r.frame - g.frame) <= gate_frames for r in r_all):
+            # a second track on a vehicle found: near a matched crossing, in its lane
+            if any(abs(r_all[i].frame - g.frame) <= gate_frames and r_all[i].lane == g.lane
+                   for i in hit_r):
                 doubles += 1
             else:
                 false += 1
@@ -247,7 +278,7 @@ def score(ref: Reference, got: Sequence[Crossing], gate_frames: float = GATE_FRA
             "lane_disagreements": sum(1 for i, j in pairs
                                       if inside(r_all[i].frame) and r_all[i].lane != g_all[j].lane),
             "frame_error_median": float(np.median([abs(r_all[i].frame - g_all[j].frame)
-                                                   for i, j in pairs])) if pairs else math.nan,
+                                                   for i, j in pairs])) if pairs else None,
         }
     through = {"vehicles": 0, "one_track": 0, "split": 0, "missed": 0}
     status: dict[str, str] = {}
@@ -283,6 +314,8 @@ def line_scan(frames: Sequence[np.ndarray], line: CountLine) -> np.ndarray:
     vehicle crossing the line is one streak; how the reference counts were read."""
     import cv2
 
+    if not len(frames):
+        raise ValueError("a line scan needs at least one frame")
     (x0, y0), (x1, y1) = line.p0, line.p1
     n = int(math.hypot(x1 - x0, y1 - y0)) + 1
     xs = np.linspace(x0, x1, n, dtype=np.float32)[None, :]

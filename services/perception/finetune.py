@@ -1,7 +1,8 @@
 """`rampguide train site`: fine-tune the detector for a new fixed camera on its own video.
 
     python -m services.perception.finetune --clip VIDEO [--out DIR] [--init WEIGHTS]
-        [--steps N] [--minutes M] [--seed S]
+        [--steps N] [--minutes M] [--seed S] [--heldout FIRST:LAST] [--buffer-frames B]
+        [--unsure] [--max-size-ratio R] [--mask X1,Y1,X2,Y2] [--fps F] [--max-frames N]
 
 The clip is split in time: a held-out part (--heldout FIRST:LAST, by default the last
 1 - TRAIN_SHARE of the frames) and, --buffer-frames on either side of it, a gap; the rest is
@@ -125,9 +126,10 @@ def training_segments(n_frames: int, heldout: tuple[int, int], buffer_frames: in
 def pseudo_label_segments(frames: Sequence[np.ndarray], segments: Sequence[tuple[int, int]],
                           params: BootstrapParams, fps: float):
     """Pseudo-labels of each segment on its own (its own background model), in clip frame
-    numbers, track ids kept apart by segment: (boxes, unsure, kept, dropped)."""
+    numbers, track ids kept apart by segment: (boxes, unsure, groups, kept, dropped)."""
     boxes: dict[int, list] = {}
     unsure: dict[int, list] = {}
+    groups: dict[int, list] = {}
     kept = dropped = 0
     for i, (a, b) in enumerate(segments):
         pl = pseudo_label(iter(frames[a:b]), params, fps=fps)
@@ -135,9 +137,11 @@ def pseudo_label_segments(frames: Sequence[np.ndarray], segments: Sequence[tuple
             boxes[k + a] = [(tid + SEGMENT_ID_STRIDE * i, *box) for tid, *box in rows]
         for k, rows in pl.unsure.items():
             unsure[k + a] = list(rows)
+        for k, rows in pl.groups.items():
+            groups[k + a] = list(rows)
         kept += pl.tracks_kept
         dropped += pl.tracks_dropped
-    return boxes, unsure, kept, dropped
+    return boxes, unsure, groups, kept, dropped
 
 
 SEGMENT_ID_STRIDE = 1_000_000
@@ -256,7 +260,7 @@ def _error(msg: str) -> int:
     return 2
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="rampguide train site",
                                  description=__doc__.splitlines()[0])
     ap.add_argument("--clip", type=Path, required=True, help="the site camera's video file")
@@ -288,7 +292,11 @@ def main(argv: list[str] | None = None) -> int:
                          "training (default: background)")
     ap.add_argument("--max-frames", type=int, default=None,
                     help="use only the first N frames of the clip (quick checks)")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     if args.steps < 1 or args.minutes <= 0:
         return _error("--steps must be >= 1 and --minutes > 0")
     clip: Path = args.clip
@@ -331,11 +339,17 @@ def main(argv: list[str] | None = None) -> int:
     log(f"{clip}: {n} frames at {fps:g} fps; frames "
         + ", ".join(f"{a}-{b - 1}" for a, b in segments)
         + f" for pseudo-labels and training, {h0}-{h1} ({h1 - h0 + 1} frames) held out")
-    boxes, unsure, kept, dropped = pseudo_label_segments(frames, segments, params, fps)
+    boxes, unsure, groups, kept, dropped = pseudo_label_segments(frames, segments, params, fps)
+    # 'don't care' in training: the groups taken out of the labels, and with --unsure all the
+    # foreground that is not a label
+    dont_care = {k: list(v) for k, v in groups.items()}
+    if args.unsure:
+        for k, v in unsure.items():
+            dont_care.setdefault(k, []).extend(v)
     pl_all = pseudo_label(iter(frames), params, fps=fps)
     reference = pseudo_label_table(pl_all.boxes, n)  # only the held-out frames are scored
     ds = Dataset.from_pseudo_labels(frames, boxes, width_px=TRAIN_WIDTH_PX,
-                                    unsure=unsure if args.unsure else None, allowed=allowed)
+                                    unsure=dont_care, allowed=allowed)
     n_pos = int((ds.labels[:, 6] > 0.5).sum())
     log(f"pseudo-labels (training part): {kept} tracks kept, "
         f"{dropped} dropped; dataset {len(ds.frames)} frames "
@@ -376,7 +390,8 @@ def main(argv: list[str] | None = None) -> int:
         "pseudo_labels_train": {"tracks_kept": kept, "tracks_dropped": dropped,
                                 "labelled_frames": len(boxes),
                                 "unsure_boxes": sum(len(v) for v in unsure.values()),
-                                "unsure_dont_care": args.unsure},
+                                "unsure_dont_care": args.unsure,
+                                "group_boxes": sum(len(v) for v in groups.values())},
         "pseudo_labels_heldout": ref_counts,
         "dataset": {"frames": len(ds.frames), "pairs": len(ds.pairs), "boxes": n_pos,
                     "dont_care": len(ds.labels) - n_pos,

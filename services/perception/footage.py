@@ -107,9 +107,12 @@ def run_clip(path: Path, detector, mask=(), fps: float | None = None,
                               "whole_clip": xing.score(reference, got, frames=len(frames)),
                               "crossings": got}
         if heldout_from is not None:
+            if not 0 <= heldout_from < len(frames):
+                raise ValueError(f"{path}: --heldout-from {heldout_from} is outside the clip's "
+                                 f"{len(frames)} frames")
             out["count_lines"]["heldout"] = xing.score(
                 reference, got, frames=len(frames), window=(heldout_from, len(frames) - 1))
-        if scans is not None:
+        if scans is not None and frames:
             out["line_scans"] = draw_line_scans(frames, reference, got, scans)
     if sheet is not None and frames:
         picks = np.linspace(len(frames) * 0.1, len(frames) - 1, sheet_frames).astype(int)
@@ -222,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     results = []
+    bad_references: list[str] = []
     for name in args.clip or CLIPS:
         spec = CLIPS[name]
         path = args.video_dir / name
@@ -231,11 +235,17 @@ def main(argv: list[str] | None = None) -> int:
         try:
             ref = xing.reference_for(name)
         except xing.ReferenceError as err:
+            # the clip is still run and reported, without its count lines
+            print(f"error: {err}; {name} runs without count lines", file=sys.stderr)
+            bad_references.append(str(err))
+            ref = None
+        try:
+            r = run_clip(path, detector, spec["mask"], spec["fps"],
+                         sheet=args.out / f"{path.stem}_sheet.png", reference=ref,
+                         heldout_from=args.heldout_from, scans=args.line_scans)
+        except ValueError as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
-        r = run_clip(path, detector, spec["mask"], spec["fps"],
-                     sheet=args.out / f"{path.stem}_sheet.png", reference=ref,
-                     heldout_from=args.heldout_from, scans=args.line_scans)
         results.append(r)
         print(f"{name}: {r['frames']} frames, {r['tracks']} tracks ({r['tracks_crossing']} of "
               f"at least {MIN_CROSSING_FRAMES} frames), median length "
@@ -250,8 +260,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  count lines, frames {args.heldout_from} on: "
                       f"{_count_summary(c['heldout'])}")
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "footage.json").write_text(json.dumps(results, indent=2, default=_plain))
-    return 0
+    (args.out / "footage.json").write_text(json.dumps(
+        {"clips": results, "bad_references": bad_references}, indent=2, default=_plain))
+    return 2 if bad_references else 0
 
 
 if __name__ == "__main__":

@@ -35,7 +35,7 @@ from services.perception.footage import CLIPS, run_clip
 from services.perception.model import WEIGHTS_DIR, WEIGHTS_FILE
 from services.perception.train import ROOT
 
-__all__ = ["add_scores", "fold_windows", "main"]
+__all__ = ["add_scores", "fold_windows", "main", "reusable"]
 
 COUNT_KEYS = ("counted", "matched", "missed", "track_crossings", "doubles", "false",
               "tracks_on_two_vehicles")
@@ -58,6 +58,23 @@ def add_scores(scores: list[dict[str, Any]]) -> dict[str, Any]:
     for s in scores:
         vehicles.update(s["vehicles"])
     return {"totals": totals, "through": through, "vehicles": vehicles}
+
+
+def reusable(folder: Path, window: tuple[int, int], buffer_frames: int) -> str | None:
+    """None when folder holds weights fine-tuned with exactly this held-out window and buffer
+    (its site.json says so); else why not."""
+    report = folder / "site.json"
+    if not (folder / WEIGHTS_FILE).is_file() or not report.is_file():
+        return f"no weights and report in {folder}"
+    try:
+        done = json.loads(report.read_text())
+        held, buf = list(done["heldout_frames"]), int(done.get("buffer_frames", 0))
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        return f"{report} unreadable ({type(err).__name__}: {err})"
+    if held != list(window) or buf != buffer_frames:
+        return (f"its weights held out {held} with a buffer of {buf}, not {list(window)} with "
+                f"{buffer_frames}")
+    return None
 
 
 def _score_weights(weights: Path, clip: Path, ref: xing.Reference,
@@ -98,13 +115,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None,
                     help="default out/perception-site/<clip stem>-folds")
     ap.add_argument("--reuse", action="store_true",
-                    help="keep the folds' weights already in --out and only score them "
-                         "(after a change to the count reference, say)")
+                    help="keep the folds' weights already in --out whose site.json holds out "
+                         "the same frames with the same buffer, and only score them (after a "
+                         "change to the count reference, say); others are fine-tuned again")
     args, extra = ap.parse_known_args(argv)
-    clip: Path = args.clip
+    clip: Path = args.clip.resolve()
     if not clip.is_file():
-        print(f"error: {clip}: no such clip", file=sys.stderr)
+        print(f"error: {args.clip}: no such clip", file=sys.stderr)
         return 2
+    # the rest goes to every fold's `train site`: checked here, before any fold starts
+    from services.perception.finetune import ClipError, build_parser, read_clip
+
+    try:
+        build_parser().parse_args(["--clip", str(clip), *extra])
+    except SystemExit:
+        print(f"error: {' '.join(extra)}: not options of `rampguide train site`",
+              file=sys.stderr)
+        return 2
+    for flag in ("--heldout", "--buffer-frames", "--out", "--steps", "--minutes", "--seed",
+                 "--init", "--max-frames"):
+        if any(e == flag or e.startswith(flag + "=") for e in extra):
+            print(f"error: {flag} is set by site-folds itself (or not allowed here)",
+                  file=sys.stderr)
+            return 2
     try:
         ref = xing.reference_for(clip.name)
     except xing.ReferenceError as err:
@@ -118,26 +151,42 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --jobs must be >= 1 and --buffer-frames >= 0", file=sys.stderr)
         return 2
     try:
+        n_frames = len(read_clip(clip, CLIPS.get(clip.name, {}).get("fps"))[0])
+    except ClipError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if n_frames != ref.frames:
+        print(f"error: {clip}: {n_frames} readable frames, but its count reference "
+              f"{ref.source} is for {ref.frames}", file=sys.stderr)
+        return 2
+    try:
         windows = fold_windows(ref.frames, args.folds)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    out: Path = args.out or ROOT / "out" / "perception-site" / f"{clip.stem}-folds"
+    init: Path = args.init.resolve()
+    out: Path = (args.out or ROOT / "out" / "perception-site" / f"{clip.stem}-folds").resolve()
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
 
     def fine_tune(i: int) -> int:
         a, b = windows[i]
-        if args.reuse and (out / f"fold-{i}" / WEIGHTS_FILE).is_file():
-            return 0
+        folder = out / f"fold-{i}"
+        if args.reuse:
+            why = reusable(folder, (a, b), args.buffer_frames)
+            if why is None:
+                return 0
+            print(f"fold {i}: {why}; fine-tuning it again", flush=True)
         cmd = [sys.executable, "-m", "services.perception.finetune", "--clip", str(clip),
                "--heldout", f"{a}:{b}", "--buffer-frames", str(args.buffer_frames),
                "--steps", str(args.steps), "--minutes", str(args.minutes),
-               "--seed", str(args.seed), "--init", str(args.init),
-               "--out", str(out / f"fold-{i}"), *extra]
+               "--seed", str(args.seed), "--init", str(init), "--out", str(folder), *extra]
         with open(out / f"fold-{i}.log", "w") as log:
-            return subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
+            code = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
                                   check=False).returncode
+        if code == 0 and not (folder / WEIGHTS_FILE).is_file():
+            code = 1  # it said it was done and wrote nothing
+        return code
 
     print(f"{clip.name}: {args.folds} folds {windows}, buffer {args.buffer_frames} frames; "
           f"fine-tuning {args.jobs} at a time (logs in {out})", flush=True)
@@ -155,12 +204,12 @@ def main(argv: list[str] | None = None) -> int:
 
     with ThreadPoolExecutor(args.jobs) as pool:
         tuned = list(pool.map(fold_score, range(args.folds)))
-    initial = _score_weights(args.init, clip, ref, windows)
+    initial = _score_weights(init, clip, ref, windows)
     result = {
         "command": "rampguide eval site-folds " + " ".join(argv if argv is not None
                                                           else sys.argv[1:]),
         "clip": str(clip), "reference": ref.source, "windows": windows,
-        "buffer_frames": args.buffer_frames, "init": str(args.init),
+        "buffer_frames": args.buffer_frames, "init": str(init),
         "folds": [{"window": list(w), "fine_tuned": s, "initial": s0}
                   for w, s, s0 in zip(windows, tuned, initial, strict=True)],
         "fine_tuned": add_scores(tuned), "initial": add_scores(initial),
