@@ -204,11 +204,19 @@ def main(argv: list[str] | None = None) -> int:
 
     from services.perception.model import Detector
 
-    ap = argparse.ArgumentParser(prog="rampguide eval footage",
-                                 description=__doc__.splitlines()[0])
-    ap.add_argument("--weights", default=None)
-    ap.add_argument("--video-dir", type=Path, default=VIDEO)
-    ap.add_argument("--out", type=Path, default=Path("out/eval/footage"))
+    ap = argparse.ArgumentParser(
+        prog="rampguide eval footage",
+        description="The camera pipeline on the real highway videos: tracks, track lengths, "
+                    "a contact sheet per clip, and, where a clip has hand-counted count "
+                    "lines (the CCTV clip), how many of the vehicles crossing them get one "
+                    "track.")
+    ap.add_argument("--weights", default=None,
+                    help="detector weights (default the committed, rendered-only ones; a site "
+                         "fine-tune's perception.pt for that site)")
+    ap.add_argument("--video-dir", type=Path, default=VIDEO,
+                    help=f"where the clips are (default {VIDEO})")
+    ap.add_argument("--out", type=Path, default=Path("out/eval/footage"),
+                    help="footage.json and the contact sheets (default out/eval/footage)")
     ap.add_argument("--heldout-from", type=int, default=None, metavar="FRAME",
                     help="also score the count lines from this frame on (a site fine-tune's "
                          "held-out part: its site.json says heldout_frames)")

@@ -101,15 +101,26 @@ def _line(name: str, s: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="rampguide eval site-folds",
-                                 description=__doc__.splitlines()[0])
-    ap.add_argument("--clip", type=Path, required=True)
-    ap.add_argument("--folds", type=int, default=3)
-    ap.add_argument("--buffer-frames", type=int, default=50)
-    ap.add_argument("--steps", type=int, default=1000)
-    ap.add_argument("--minutes", type=float, default=15.0)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--init", type=Path, default=WEIGHTS_DIR / WEIGHTS_FILE)
+    ap = argparse.ArgumentParser(
+        prog="rampguide eval site-folds",
+        description="Cross-fit a site fine-tune on its own clip: fine-tune on all but one part "
+                    "of the clip, score that part's hand-counted count-line crossings, for "
+                    "each part in turn, and sum.",
+        epilog="Any other option is passed on to every fold's `rampguide train site` (e.g. "
+               "--unsure, --max-size-ratio 1.6); see `rampguide train site --help`.")
+    ap.add_argument("--clip", type=Path, required=True,
+                    help="the site's video; it needs a count reference in "
+                         "services/perception/reference/")
+    ap.add_argument("--folds", type=int, default=3, help="parts of the clip (default 3)")
+    ap.add_argument("--buffer-frames", type=int, default=50,
+                    help="frames on either side of a part not trained on either (default 50)")
+    ap.add_argument("--steps", type=int, default=1000, help="fine-tuning steps per fold")
+    ap.add_argument("--minutes", type=float, default=15.0,
+                    help="wall-time cap of each fold's training")
+    ap.add_argument("--seed", type=int, default=0, help="training seed")
+    ap.add_argument("--init", type=Path, default=WEIGHTS_DIR / WEIGHTS_FILE,
+                    help="weights every fold starts from, and that are scored beside them "
+                         "(default the committed ones)")
     ap.add_argument("--jobs", type=int, default=1, help="folds fine-tuned at once (one core "
                                                         "each)")
     ap.add_argument("--out", type=Path, default=None,
