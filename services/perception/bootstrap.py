@@ -30,7 +30,7 @@ from collections.abc import Iterable
 import cv2
 import numpy as np
 
-from services.perception.core import Detections, Tracker, TrackerParams
+from services.perception.core import Detections, Tracker, TrackerParams, iou_xyxy
 
 __all__ = ["BootstrapParams", "PseudoLabels", "SizeModel", "colour_embedding", "pseudo_label",
            "size_model"]
@@ -172,7 +172,7 @@ def pseudo_label(frames: Iterable[np.ndarray], params: BootstrapParams | None = 
     for k, blobs in blobs_of.items():
         labels = np.array([r[1:] for r in out.get(k, [])], dtype=float).reshape(-1, 4)
         for b in blobs:
-            if not len(labels) or _iou(b, labels).max() < UNSURE_IOU:
+            if not len(labels) or iou_xyxy(b[None], labels).max() < UNSURE_IOU:
                 unsure.setdefault(k, []).append(tuple(map(float, b)))
     return PseudoLabels(out, n_frames, kept, dropped, blobs_total, unsure, groups)
 
@@ -222,16 +222,6 @@ def size_model(boxes, min_boxes: int = 50, rounds: int = 5, band: float = 0.3
         fits.append((float(c[0]), float(c[1])))
     return SizeModel(fits[0], fits[1])
 
-
-def _iou(box: np.ndarray, others: np.ndarray) -> np.ndarray:
-    x1 = np.maximum(box[0], others[:, 0])
-    y1 = np.maximum(box[1], others[:, 1])
-    x2 = np.minimum(box[2], others[:, 2])
-    y2 = np.minimum(box[3], others[:, 3])
-    inter = (x2 - x1).clip(0) * (y2 - y1).clip(0)
-    area = (box[2] - box[0]) * (box[3] - box[1])
-    areas = (others[:, 2] - others[:, 0]) * (others[:, 3] - others[:, 1])
-    return inter / np.maximum(area + areas - inter, 1e-9)
 
 
 def _steady(obs: list[tuple[int, np.ndarray]], p: BootstrapParams

@@ -63,7 +63,10 @@ class _Scaled:
 def run_clip(path: Path, detector, mask=(), fps: float | None = None,
              sheet: Path | None = None, sheet_frames: int = 12,
              reference: xing.Reference | None = None, heldout_from: int | None = None,
-             scans: Path | None = None) -> dict:
+             scans: Path | None = None, pseudo_labels: bool = True) -> dict:
+    """The tracker over a clip: track counts and lengths; with pseudo_labels, the
+    pseudo-labeller's own count beside them (an independent count); the count-line scores where
+    a reference is given; the contact sheet and the line scans where asked for."""
     src = open_source(str(path), fps=fps)
     det = _Scaled(detector)
     tracker = Tracker(TrackerParams())
@@ -81,11 +84,6 @@ def run_clip(path: Path, detector, mask=(), fps: float | None = None,
     for rs in rows.values():
         for r in rs:
             lengths[r[0]] = lengths.get(r[0], 0) + 1
-    pl = pseudo_label(iter(frames), BootstrapParams(mask_boxes=tuple(mask)), fps=src.fps)
-    pl_len: dict[int, int] = {}
-    for rs in pl.boxes.values():
-        for r in rs:
-            pl_len[r[0]] = pl_len.get(r[0], 0) + 1
     out = {
         "clip": path.name, "frames": len(frames), "fps": src.fps,
         "tracks": len(lengths),
@@ -95,12 +93,18 @@ def run_clip(path: Path, detector, mask=(), fps: float | None = None,
         "track_length_p90_frames": float(np.percentile(list(lengths.values()), 90)) if lengths
         else 0.0,
         "boxes_per_frame": float(np.mean([len(v) for v in rows.values()])) if rows else 0.0,
-        "pseudo_label_tracks": pl.tracks_kept,
-        "pseudo_label_length_median_frames": float(np.median(list(pl_len.values())))
-        if pl_len else 0.0,
         "cpu_ms_per_frame_median": float(np.median(cpu) * 1e3) if cpu else 0.0,
         "source_counters": src.counters.__dict__,
     }
+    if pseudo_labels:
+        pl = pseudo_label(iter(frames), BootstrapParams(mask_boxes=tuple(mask)), fps=src.fps)
+        pl_len: dict[int, int] = {}
+        for rs in pl.boxes.values():
+            for r in rs:
+                pl_len[r[0]] = pl_len.get(r[0], 0) + 1
+        out["pseudo_label_tracks"] = pl.tracks_kept
+        out["pseudo_label_length_median_frames"] = (
+            float(np.median(list(pl_len.values()))) if pl_len else 0.0)
     if reference is not None:
         got = xing.track_crossings(rows, reference.lines)
         out["count_lines"] = {"reference": reference.source,
@@ -134,6 +138,7 @@ def draw_line_scans(frames, reference: xing.Reference, got, folder: Path,
     import cv2
 
     folder.mkdir(parents=True, exist_ok=True)
+    stem = Path(reference.clip).stem
     # where the lines are: drawn on a frame from the middle of the clip, twice the size
     view = cv2.resize(frames[len(frames) // 2], None, fx=2, fy=2,
                       interpolation=cv2.INTER_CUBIC)
@@ -146,7 +151,7 @@ def draw_line_scans(frames, reference: xing.Reference, got, folder: Path,
         cv2.circle(view, split, 4, (0, 0, 255), -1)
         cv2.putText(view, name, (a[0] + 4, a[1] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                     (0, 255, 255), 1)
-    path = folder / f"{reference.clip.rsplit('.', 1)[0]}_count_lines.png"
+    path = folder / f"{stem}_count_lines.png"
     cv2.imwrite(str(path), view)
     written = [str(path)]
     for name, line in reference.lines.items():
@@ -178,7 +183,7 @@ def draw_line_scans(frames, reference: xing.Reference, got, folder: Path,
                                 colour, 1)
             cols.append(panel)
             cols.append(np.full((chunk * sy, 6, 3), 160, np.uint8))
-        path = folder / f"{reference.clip.rsplit('.', 1)[0]}_{name}.png"
+        path = folder / f"{stem}_{name}.png"
         cv2.imwrite(str(path), np.hstack(cols[:-1]))
         written.append(str(path))
     return written

@@ -88,7 +88,8 @@ def _score_weights(weights: Path, clip: Path, ref: xing.Reference,
     torch.set_num_threads(1)
     spec = CLIPS.get(clip.name, {})
     detector = Detector(weights, score_threshold=TrackerParams().low_score)
-    r = run_clip(clip, detector, spec.get("mask", ()), spec.get("fps"), reference=ref)
+    r = run_clip(clip, detector, spec.get("mask", ()), spec.get("fps"), reference=ref,
+                 pseudo_labels=False)
     got = r["count_lines"]["crossings"]
     return [xing.score(ref, got, frames=r["frames"], window=w) for w in windows]
 
