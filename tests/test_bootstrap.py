@@ -66,7 +66,8 @@ def test_rendered_clip_pseudo_labels_agree_with_ground_truth():
             t = 120.0 + i / setup.frame_rate_hz
             assert feed.advance_to(t)
             frames.append(renderer.render(feed.states_at(t), t))
-    pl = pseudo_label((f.image for f in frames), fps=setup.frame_rate_hz)
+    pl = pseudo_label((f.image for f in frames), BootstrapParams(carry_frames=0, max_gap_frames=0),
+                      fps=setup.frame_rate_hz)
     tp = fp = 0
     for k, rows in pl.boxes.items():
         gt = np.array([v.box_px for v in frames[k].truth if v.visibility > 0.5]).reshape(-1, 4)
@@ -75,9 +76,22 @@ def test_rendered_clip_pseudo_labels_agree_with_ground_truth():
         hit = (iou.max(axis=1) >= 0.3) if gt.size else np.zeros(len(boxes), dtype=bool)
         tp += int(hit.sum())
         fp += int((~hit).sum())
-    # most pseudo-labels are on a real vehicle (loosely: a blob box is not a tight box)
+    # most plain pseudo-labels are on a real vehicle (loosely: a blob box is not a tight box)
     assert tp + fp > 200
     assert tp / (tp + fp) >= 0.7, (tp, fp)
+    # and so are the boxes carried through merges (the labels the plain run does not have)
+    carry = pseudo_label((f.image for f in frames), fps=setup.frame_rate_hz)  # the default
+    plain = {(k, tuple(np.round(r[1:], 3))) for k, rows in pl.boxes.items() for r in rows}
+    on = off = 0
+    for k, rows in carry.boxes.items():
+        gt = np.array([v.box_px for v in frames[k].truth if v.visibility > 0.5]).reshape(-1, 4)
+        for r in rows:
+            if (k, tuple(np.round(r[1:], 3))) in plain:
+                continue
+            hit = bool(gt.size) and iou_xyxy(np.array([r[1:]]), gt).max() >= 0.3
+            on, off = on + hit, off + (not hit)
+    assert on + off == carry.carried >= 20
+    assert on / (on + off) >= 0.8, (on, off)
 
 
 def test_size_model_fits_the_perspective_and_flags_groups_of_touching_vehicles():
@@ -102,3 +116,110 @@ def test_size_model_fits_the_perspective_and_flags_groups_of_touching_vehicles()
     assert size_model(boxes[:20]) is None
     flipped = np.column_stack([x1, 240 - y2, x1 + w, 240 - y2 + h])
     assert size_model(flipped) is None
+
+
+def _moving(start, velocity, size, frames):
+    x, y = start
+    return [(k, np.array([x + velocity * k, y, x + velocity * k + size[0], y + size[1]],
+                         dtype=float)) for k in frames]
+
+
+def test_a_label_that_holds_a_merged_neighbour_becomes_a_group_and_both_are_carried():
+    from services.perception.bootstrap import carry_through_merges
+
+    # car A drives right at 2 px/frame, car B stands just ahead in the next lane's image
+    # position; from frame 10 their blobs touch: the labeller's tracker loses A and follows the
+    # joined blob as B (a 'steady' box twice B's size)
+    a = _moving((0, 100), 2.0, (20, 14), range(0, 10))
+    b_alone = _moving((40, 100), 0.2, (20, 14), range(0, 10))
+    merged = [(k, np.array([2.0 * k, 100, 40 + 0.2 * k + 20, 114], dtype=float))
+              for k in range(10, 20)]
+    blobs = {k: np.array([box for _, box in (a + b_alone) if _ == k]) for k in range(10)}
+    blobs.update({k: box[None] for k, box in merged})
+    p = BootstrapParams(carry_frames=6, max_gap_frames=0)
+    good, extra, groups = carry_through_merges({1: a, 2: b_alone + merged}, blobs, (240, 320), p)
+    # B's joined boxes that hold A's carried box are groups, out of B's labels
+    assert sorted(groups) == list(range(10, 16))
+    assert all(t == 2 for rows in groups.values() for t, _ in rows)
+    # A is carried 6 frames on, where it would be: inside the blob, at 2 px/frame
+    carried_a = {k: box for k, box in good[1] if k >= 10}
+    assert sorted(carried_a) == list(range(10, 16))
+    for k, box in carried_a.items():
+        np.testing.assert_allclose(box, [2.0 * k, 100, 2.0 * k + 20, 114], atol=1e-6)
+    # B, out of its group frames, is carried forward from its own last box too
+    carried_b = {k: box for k, box in good[2] if 10 <= k < 16}
+    assert sorted(carried_b) == list(range(10, 16))
+    assert all(box[2] - box[0] == pytest.approx(20.0) for box in carried_b.values())
+    # past the carry, B's joined boxes stay its labels (nothing says they are groups)
+    assert [k for k, _ in good[2] if k >= 16] == [16, 17, 18, 19]
+    assert sum(len(v) for v in extra.values()) == 12
+
+
+def test_gaps_are_interpolated_only_where_short_and_inside_the_foreground():
+    from services.perception.bootstrap import carry_through_merges
+
+    track = _moving((0, 50), 3.0, (16, 12), [*range(0, 5), *range(9, 14), *range(30, 35)])
+    whole = _moving((0, 50), 3.0, (16, 12), range(0, 35))
+    blobs = {k: box[None] for k, box in whole}
+    del blobs[6]  # no foreground there: the vehicle is not labelled where it cannot be seen
+    p = BootstrapParams(carry_frames=0, max_gap_frames=5)
+    good, extra, groups = carry_through_merges({7: track}, blobs, (240, 320), p)
+    assert sorted(extra) == [5, 7, 8]  # the 4-frame gap, less frame 6; not the 15-frame one
+    for k, box in good[7]:
+        np.testing.assert_allclose(box, dict(whole)[k], atol=1e-6)
+    assert groups == {}
+
+
+def test_carrying_stops_where_the_box_leaves_the_foreground_or_the_image():
+    from services.perception.bootstrap import carry_through_merges
+
+    track = _moving((250, 80), 10.0, (30, 20), range(0, 5))  # drives out of a 320-px frame
+    blobs = {k: np.array([[0.0, 0.0, 320.0, 240.0]]) for k in range(0, 20)}
+    p = BootstrapParams(carry_frames=10, max_gap_frames=0)
+    good, extra, _ = carry_through_merges({1: track}, blobs, (240, 320), p)
+    # frame 5 ends at x 320; frame 6 is half out (less than half of it left in the frame)
+    assert sorted(extra) == [5]
+    # and with no foreground after its last box, nothing is carried at all
+    blobs = {k: (np.array([[0.0, 0.0, 320.0, 240.0]]) if k < 5 else np.zeros((0, 4)))
+             for k in range(0, 20)}
+    good, extra, _ = carry_through_merges({1: track}, blobs, (240, 320), p)
+    assert extra == {} and len(good[1]) == 5
+    # frames before the first box: carried backwards the same way
+    late = _moving((0, 80), 4.0, (30, 20), range(10, 15))
+    blobs = {k: np.array([[0.0, 0.0, 320.0, 240.0]]) for k in range(5, 20)}
+    _, extra, _ = carry_through_merges({1: late}, blobs, (240, 320), p)
+    assert sorted(extra) == [*range(5, 10), *range(15, 20)]
+
+
+@pytest.mark.shared_data
+def test_on_the_cctv_clip_carrying_splits_groups_of_touching_vehicles():
+    from services.perception.bootstrap import CARRY_INSIDE, _inside
+    from services.perception.finetune import read_clip
+
+    frames, fps = read_clip(VIDEO / "highway_cctv_320x240_25fps.avi")
+    plain = pseudo_label(iter(frames), BootstrapParams(mask_boxes=(OVERLAY,), carry_frames=0,
+                                                       max_gap_frames=0), fps=fps)
+    carry = pseudo_label(iter(frames), BootstrapParams(mask_boxes=(OVERLAY,)), fps=fps)
+    assert BootstrapParams().carry_frames == 25 and BootstrapParams().max_gap_frames == 50
+    assert plain.carried == 0 and plain.groups == {}
+    assert carry.tracks_kept == plain.tracks_kept
+    n_plain = sum(len(v) for v in plain.boxes.values())
+    n_carry = sum(len(v) for v in carry.boxes.values())
+    n_groups = sum(len(v) for v in carry.groups.values())
+    assert carry.carried >= 100 and n_groups >= 50
+    assert n_carry == n_plain + carry.carried - n_groups
+    # every group holds a label of its own vehicles, and is no longer a label itself
+    for k, groups in carry.groups.items():
+        labels = np.array([r[1:] for r in carry.boxes.get(k, [])], dtype=float).reshape(-1, 4)
+        for g in groups:
+            assert any(_inside(b, np.array([g])) >= CARRY_INSIDE for b in labels), (k, g)
+            assert not len(labels) or iou_xyxy(np.array([g]), labels).max() < 0.99, (k, g)
+    # frame 700, left carriageway: a white car, a van and a dark car touching (L19, L20 of the
+    # count reference) are one label without carrying, two inside the group with it
+    region = np.array([[60.0, 45.0, 145.0, 95.0]])
+
+    def inside(pl):
+        return [r for r in pl.boxes[700] if _inside(np.array(r[1:]), region) >= 0.9]
+
+    assert len(inside(plain)) == 1
+    assert len(inside(carry)) == 2

@@ -180,3 +180,13 @@ def test_a_missing_clip_or_weights_is_exit_code_2_naming_the_file(tmp_path, caps
     assert finetune.main(["--clip", str(clip), "--out", str(tmp_path / "o")]) == 2
     assert str(clip) in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_bad_labeller_options_are_exit_code_2_before_any_clip_is_read(tmp_path, capsys):
+    clip = tmp_path / "never_read.avi"  # does not exist: the options are checked first
+    for opt, msg in ((["--carry-frames", "-1"], "--carry-frames"),
+                     (["--max-gap-frames", "-5"], "--max-gap-frames"),
+                     (["--max-size-ratio", "-0.5"], "--max-size-ratio")):
+        assert finetune.main(["--clip", str(clip), *opt]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and str(clip) not in err

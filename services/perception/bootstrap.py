@@ -17,9 +17,20 @@ of touching vehicles that the tracker followed as one, and is unsure too. Neithe
 CCTV clip's vehicles better than the plain labels (docs/PERCEPTION.md), so both are off by
 default.
 
+With ``carry_frames`` (and ``max_gap_frames``) set, kept tracks are carried through merges
+(carry_through_merges): where two vehicles' blobs touch, the labeller's tracker follows the
+joined blob as one of them; each track is carried on from its own last steady box (and back
+from its first, and across short gaps) while it stays inside the foreground, and a label that
+holds another vehicle's carried box is a group, 'don't care' in training, with the carried
+boxes as labels in its place. On by default: cross-fitted on the CCTV clip's hand count, it
+found more crossings than the plain labels in each of three training seeds, and kept as many
+or more vehicles on one track, with a few more doubled (docs/PERCEPTION.md); ``carry_frames=0,
+max_gap_frames=0`` gives the plain labels.
+
 What this cannot do, and the fine-tuned detector then inherits: vehicles that stand still
-(they melt into the background), two vehicles whose blobs touch (one box for both, until they
-separate), and the first frames (the background model needs ``warmup_frames`` to settle).
+(they melt into the background), two vehicles whose blobs touch for longer than a carry (one
+box for both, until they separate) or that were never apart in the clip, and the first frames
+(the background model needs ``warmup_frames`` to settle).
 """
 
 from __future__ import annotations
@@ -32,8 +43,8 @@ import numpy as np
 
 from services.perception.core import Detections, Tracker, TrackerParams, iou_xyxy
 
-__all__ = ["BootstrapParams", "PseudoLabels", "SizeModel", "colour_embedding", "pseudo_label",
-           "size_model"]
+__all__ = ["BootstrapParams", "PseudoLabels", "SizeModel", "carry_through_merges",
+           "colour_embedding", "pseudo_label", "size_model"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +67,16 @@ class BootstrapParams:
     # and becomes unsure; 0 (the default) keeps every box. 1.6 was tried on the CCTV clip and
     # did not count its vehicles better (docs/PERCEPTION.md)
     max_size_ratio: float = 0.0
+    # carrying kept tracks through merges (carry_through_merges): a track's box is carried at
+    # most carry_frames on from its steady boxes and interpolated across gaps of at most
+    # max_gap_frames, wherever it stays inside a foreground blob; 0 and 0 turn it off (the
+    # labels before it: fewer CCTV crossings found in each of three training seeds,
+    # docs/PERCEPTION.md)
+    carry_frames: int = 25
+    max_gap_frames: int = 50
+    # carry in the site's perspective (size_model's horizon) instead of each box edge in a
+    # straight line; on rendered video with truth the straight lines were the closer
+    perspective_carry: bool = False
 
 
 def colour_embedding(image: np.ndarray, boxes: np.ndarray, bins: int = 8) -> np.ndarray:
@@ -90,6 +111,7 @@ class PseudoLabels:
     # frame -> boxes (x1, y1, x2, y2) taken out of the labels as groups (max_size_ratio)
     groups: dict[int, list[tuple[float, float, float, float]]] = dataclasses.field(
         default_factory=dict)
+    carried: int = 0  # boxes added by carry_through_merges
 
     def mot_rows(self) -> list[str]:
         """MOTChallenge lines (1-based frames, left, top, width, height, conf 1)."""
@@ -132,8 +154,10 @@ def pseudo_label(frames: Iterable[np.ndarray], params: BootstrapParams | None = 
     seen: dict[int, list[tuple[int, np.ndarray]]] = {}
     blobs_of: dict[int, np.ndarray] = {}
     n_frames = blobs_total = 0
+    image_hw = None
     for k, image in enumerate(frames):
         n_frames += 1
+        image_hw = image.shape[:2]
         fg = sub.apply(image)
         if k < p.warmup_frames:
             continue
@@ -146,16 +170,31 @@ def pseudo_label(frames: Iterable[np.ndarray], params: BootstrapParams | None = 
             seen.setdefault(tr.track_id, []).append((k, np.array(tr.box)))
     out: dict[int, list[tuple[int, float, float, float, float]]] = {}
     kept = dropped = 0
+    good_of: dict[int, list[tuple[int, np.ndarray]]] = {}
     for tid, obs in seen.items():
         good = _steady(obs, p)
         if _vehicle_like(good, p):
             kept += 1
-            for k, b in good:
-                out.setdefault(k, []).append((tid, *map(float, b)))
+            good_of[tid] = good
         else:
             dropped += 1
-    unsure: dict[int, list[tuple[float, float, float, float]]] = {}
     groups: dict[int, list[tuple[float, float, float, float]]] = {}
+    carried = 0
+    if (p.carry_frames > 0 or p.max_gap_frames > 0) and image_hw is not None:
+        horizon = None
+        if p.perspective_carry:
+            whole = [b for g in good_of.values() for _, b in g if b[3] < image_hw[0] - 1]
+            model = size_model(whole)
+            horizon = model.horizon() if model is not None else None
+        good_of, extra, flagged = carry_through_merges(good_of, blobs_of, image_hw, p,
+                                                       horizon=horizon)
+        carried = sum(len(v) for v in extra.values())
+        for k, rows in flagged.items():
+            groups.setdefault(k, []).extend(tuple(map(float, b)) for _, b in rows)
+    for tid, good in good_of.items():
+        for k, b in good:
+            out.setdefault(k, []).append((tid, *map(float, b)))
+    unsure: dict[int, list[tuple[float, float, float, float]]] = {}
     if p.max_size_ratio > 0:
         model = size_model([r[1:] for rows in out.values() for r in rows])
         if model is not None:
@@ -174,7 +213,7 @@ def pseudo_label(frames: Iterable[np.ndarray], params: BootstrapParams | None = 
         for b in blobs:
             if not len(labels) or iou_xyxy(b[None], labels).max() < UNSURE_IOU:
                 unsure.setdefault(k, []).append(tuple(map(float, b)))
-    return PseudoLabels(out, n_frames, kept, dropped, blobs_total, unsure, groups)
+    return PseudoLabels(out, n_frames, kept, dropped, blobs_total, unsure, groups, carried)
 
 
 UNSURE_IOU = 0.5  # a blob overlapping a kept box this much is that box, not unsure foreground
@@ -188,6 +227,10 @@ class SizeModel:
 
     width: tuple[float, float]
     height: tuple[float, float]
+
+    def horizon(self) -> float:
+        """The image row where a vehicle's box height would shrink to nothing."""
+        return -self.height[1] / self.height[0]
 
     def ratio(self, boxes: np.ndarray) -> np.ndarray:
         """(n, 2): each box's width and height over the model's at its bottom row."""
@@ -243,3 +286,237 @@ def _vehicle_like(obs: list[tuple[int, np.ndarray]], p: BootstrapParams) -> bool
         return False
     centres = np.array([[(b[0] + b[2]) / 2, (b[1] + b[3]) / 2] for _, b in obs])
     return bool(np.linalg.norm(centres[-1] - centres[0]) >= p.min_travel_px)
+
+
+CARRY_INSIDE = 0.8  # a carried box lies this much (of its area) inside one foreground blob box
+GROUP_AREA = 1.5  # a label holding another track's carried box, and this much larger, is a group
+FIT_OBS = 8  # steady boxes a track's motion is fitted to at either end (linear in time)
+MIN_FIT_OBS = 4
+CARRY_DUPLICATE_IOU = 0.3  # a carried box overlapping another label this much is that label
+
+
+def _area(b) -> float:
+    return float(max(b[2] - b[0], 0.0) * max(b[3] - b[1], 0.0))
+
+
+def _inside(box: np.ndarray, others: np.ndarray) -> float:
+    """The largest share of box's area that lies inside one of others (n, 4)."""
+    if not len(others):
+        return 0.0
+    ix = np.clip(np.minimum(box[2], others[:, 2]) - np.maximum(box[0], others[:, 0]), 0, None)
+    iy = np.clip(np.minimum(box[3], others[:, 3]) - np.maximum(box[1], others[:, 1]), 0, None)
+    return float((ix * iy).max() / max(_area(box), 1e-6))
+
+
+def _motion(fit: list[tuple[int, np.ndarray]], horizon: float | None, image_h: int):
+    """frame -> box for a track's motion fitted to the boxes of fit. With the site's horizon
+    row (a flat road, as size_model sees it) the fit is in perspective: a vehicle at constant
+    speed has 1 / (bottom row - horizon) linear in time, its box size proportional to (bottom
+    row - horizon), and its centre column linear in it. Boxes cut by the image's bottom edge
+    cannot say where the vehicle stands; with fewer than MIN_FIT_OBS whole boxes, or no
+    horizon, each edge is a straight line in time."""
+    kk = np.array([k for k, _ in fit], dtype=float)
+    bb = np.array([b for _, b in fit], dtype=float)
+    if horizon is not None:
+        whole = bb[:, 3] < image_h - 1
+        s = bb[:, 3] - horizon
+        ok = whole & (s > PERSPECTIVE_MIN_DEPTH_PX)
+        if ok.sum() >= MIN_FIT_OBS:
+            k, b, s = kk[ok], bb[ok], s[ok]
+            one = np.ones_like(k)
+            a_inv = np.linalg.lstsq(np.column_stack([k, one]), 1.0 / s, rcond=None)[0]
+            xc = (b[:, 0] + b[:, 2]) / 2
+            by_depth = np.ptp(s) >= 0.1 * s.mean()
+            a_x = np.linalg.lstsq(np.column_stack([s if by_depth else k, one]), xc,
+                                  rcond=None)[0]
+            rw = float(np.median((b[:, 2] - b[:, 0]) / s))
+            rh = float(np.median((b[:, 3] - b[:, 1]) / s))
+
+            def at(frame: int) -> np.ndarray | None:
+                inv = a_inv[0] * frame + a_inv[1]
+                if inv <= 1e-4:
+                    return None  # at the camera, or past it
+                d = 1.0 / inv
+                x = a_x[0] * (d if by_depth else frame) + a_x[1]
+                y2 = horizon + d
+                return np.array([x - rw * d / 2, y2 - rh * d, x + rw * d / 2, y2])
+
+            return at
+    coef = np.linalg.lstsq(np.column_stack([kk, np.ones_like(kk)]), bb, rcond=None)[0]
+    return lambda frame: coef[0] * frame + coef[1]
+
+
+PERSPECTIVE_MIN_DEPTH_PX = 3.0
+
+
+def _extrapolated(fit: list[tuple[int, np.ndarray]], start: int, step: int,
+                  own: dict[int, np.ndarray], blobs_of: dict[int, np.ndarray],
+                  image_hw: tuple[int, int], p: BootstrapParams, horizon: float | None = None
+                  ) -> tuple[dict[int, np.ndarray], list[int]]:
+    """A track's box carried from frame start in direction step (+1 on, -1 back) by its motion
+    fitted to the boxes of fit (_motion), at most carry_frames, ending at the first frame it
+    leaves the foreground or the image. Where the track has a box of its own (own: frame ->
+    box), that box is a group if it holds the carried one and is GROUP_AREA times larger (the
+    labeller's tracker jumped onto a blob of two vehicles): the carry goes on through it; any
+    other box of its own ends the carry. Returns (frame -> carried box, the frames whose own
+    box is a group)."""
+    h, w = image_hw
+    motion = _motion(fit, horizon, h)
+    out: dict[int, np.ndarray] = {}
+    groups: list[int] = []
+    k = start
+    for _ in range(p.carry_frames):
+        k += step
+        if k not in blobs_of:
+            break
+        b = motion(k)
+        if b is None:
+            break
+        c = np.array([max(b[0], 0.0), max(b[1], 0.0), min(b[2], w), min(b[3], h)])
+        if (b[2] - b[0] < 2 or b[3] - b[1] < 2 or _area(c) < 0.5 * _area(b)
+                or _inside(c, blobs_of[k]) < CARRY_INSIDE):
+            break
+        if k in own:
+            if not _holds(own[k], c):
+                break
+            groups.append(k)
+        out[k] = c
+    return out, groups
+
+
+def _holds(group: np.ndarray, box: np.ndarray) -> bool:
+    """group holds box: box lies inside it and it is GROUP_AREA times larger."""
+    return _inside(box, group[None]) >= CARRY_INSIDE and _area(group) >= GROUP_AREA * _area(box)
+
+
+def _alike(a: np.ndarray, b: np.ndarray, ratio: float) -> bool:
+    r = _area(a) / max(_area(b), 1e-6)
+    return 1.0 / ratio <= r <= ratio
+
+
+def _predicted(good: list[tuple[int, np.ndarray]], blobs_of: dict[int, np.ndarray],
+               image_hw: tuple[int, int], p: BootstrapParams, horizon: float | None = None
+               ) -> tuple[dict[int, np.ndarray], set[int]]:
+    """A track's boxes where it has none, or only a group's: (frame -> box, the frames where
+    its own box is a group). Across a gap of at most max_gap_frames between two boxes of like
+    size (within max_size_jump) the box is interpolated; elsewhere it is carried
+    (_extrapolated, fitted to FIT_OBS boxes on that side) from either side of a gap, back from
+    the first box and on from the last. Where two carries reach a frame, the smaller box is
+    taken: the larger guess is the more likely a group's. Only boxes inside a foreground blob
+    are kept."""
+    pred: dict[int, np.ndarray] = {}
+    self_groups: set[int] = set()
+    if not good:
+        return pred, self_groups
+    own = dict(good)
+    guesses: dict[int, list[np.ndarray]] = {}
+    interpolate = []
+    sides = [(good[:FIT_OBS], good[0][0], -1)]
+    for i in range(len(good) - 1):
+        (ka, ba), (kb, bb) = good[i], good[i + 1]
+        if kb - ka <= 1:
+            continue
+        if kb - ka <= p.max_gap_frames + 1 and _alike(ba, bb, p.max_size_jump):
+            interpolate.append(i)
+        else:
+            sides.append((good[max(0, i + 1 - FIT_OBS):i + 1], ka, 1))
+            sides.append((good[i + 1:i + 1 + FIT_OBS], kb, -1))
+    sides.append((good[-FIT_OBS:], good[-1][0], 1))
+    if p.carry_frames > 0:
+        for fit, start, step in sides:
+            if len(fit) < MIN_FIT_OBS:
+                continue
+            carried, groups = _extrapolated(fit, start, step, own, blobs_of, image_hw, p,
+                                            horizon)
+            for k, b in carried.items():
+                guesses.setdefault(k, []).append(b)
+            self_groups.update(groups)
+    for k, bs in guesses.items():
+        if k not in own or k in self_groups:
+            pred[k] = min(bs, key=_area)
+    for i in interpolate:
+        (ka, ba), (kb, bb) = good[i], good[i + 1]
+        for k in range(ka + 1, kb):
+            t = (k - ka) / (kb - ka)
+            b = (1 - t) * ba + t * bb
+            if k in blobs_of and _inside(b, blobs_of[k]) >= CARRY_INSIDE:
+                pred[k] = b
+    return pred, self_groups
+
+
+def carry_through_merges(good_of: dict[int, list[tuple[int, np.ndarray]]],
+                         blobs_of: dict[int, np.ndarray], image_hw: tuple[int, int],
+                         p: BootstrapParams, rounds: int = 3, horizon: float | None = None):
+    """Keep two vehicles apart while their blobs touch. Background subtraction gives one blob
+    for two vehicles that touch in the image (side by side, or one hiding part of another);
+    the labeller's tracker then follows the blob as one track and its box becomes a label of
+    both. Each kept track is carried where it has no steady box (_predicted: across short
+    gaps, and a little way past its ends, while it stays inside a foreground blob); a label
+    that holds another track's carried box and is GROUP_AREA times larger is a group. Groups
+    leave the labels (they become 'don't care' in training, and the group's own track is then
+    carried through them too), and the carried boxes become labels. Pure.
+
+    good_of: track id -> [(frame, box)] of its steady boxes, frames ascending; blobs_of: frame
+    -> (n, 4) foreground blob boxes. Returns (good_of with the carried boxes in, {frame:
+    [(track id, box)]} of the carried boxes, {frame: [(track id, box)]} of the groups)."""
+    good_of = {t: list(g) for t, g in good_of.items()}
+    flagged: dict[int, list[tuple[int, np.ndarray]]] = {}
+    preds: dict[int, dict[int, np.ndarray]] = {}
+    for _ in range(rounds):
+        preds, selfs = {}, {}
+        for t, g in good_of.items():
+            preds[t], selfs[t] = _predicted(g, blobs_of, image_hw, p, horizon)
+        at: dict[int, list[tuple[int, np.ndarray]]] = {}
+        for t, pr in preds.items():
+            for k, b in pr.items():
+                at.setdefault(k, []).append((t, b))
+        found = False
+        for t, g in good_of.items():
+            keep = []
+            for k, b in g:
+                if k in selfs[t] or any(u != t and _holds(b, c) for u, c in at.get(k, [])):
+                    flagged.setdefault(k, []).append((t, b))
+                    found = True
+                else:
+                    keep.append((k, b))
+            good_of[t] = keep
+        if not found:
+            break
+    else:
+        preds = {t: _predicted(g, blobs_of, image_hw, p, horizon)[0]
+                 for t, g in good_of.items()}
+    labels: dict[int, list[np.ndarray]] = {}
+    for g in good_of.values():
+        for k, b in g:
+            labels.setdefault(k, []).append(b)
+    extra: dict[int, list[tuple[int, np.ndarray]]] = {}
+    for t in sorted(preds):
+        for k in sorted(preds[t]):
+            b = preds[t][k]
+            others = labels.get(k, [])
+            if others and iou_xyxy(b[None], np.array(others)).max() >= CARRY_DUPLICATE_IOU:
+                continue
+            extra.setdefault(k, []).append((t, b))
+            labels.setdefault(k, []).append(b)
+    for k, rows in extra.items():
+        for t, b in rows:
+            good_of[t].append((k, b))
+    # a group none of whose vehicles ended up labelled inside it (its carried box was another
+    # label's double, or a later round carried it elsewhere) stays the label it was, in place
+    # of any box carried for its track there
+    for k in list(flagged):
+        inside = np.array(labels.get(k, []), dtype=float).reshape(-1, 4)
+        still = []
+        for t, b in flagged[k]:
+            if any(_inside(c, b[None]) >= CARRY_INSIDE for c in inside):
+                still.append((t, b))
+            else:
+                good_of[t] = [o for o in good_of[t] if o[0] != k] + [(k, b)]
+                extra[k] = [r for r in extra.get(k, []) if r[0] != t]
+        if still:
+            flagged[k] = still
+        else:
+            del flagged[k]
+    for t in good_of:
+        good_of[t].sort(key=lambda o: o[0])
+    return good_of, {k: v for k, v in extra.items() if v}, flagged

@@ -2,7 +2,8 @@
 
     python -m services.perception.finetune --clip VIDEO [--out DIR] [--init WEIGHTS]
         [--steps N] [--minutes M] [--seed S] [--heldout FIRST:LAST] [--buffer-frames B]
-        [--unsure] [--max-size-ratio R] [--mask X1,Y1,X2,Y2] [--fps F] [--max-frames N]
+        [--unsure] [--max-size-ratio R] [--carry-frames C] [--max-gap-frames G]
+        [--carry-perspective] [--mask X1,Y1,X2,Y2] [--fps F] [--max-frames N]
 
 The clip is split in time: a held-out part (--heldout FIRST:LAST, by default the last
 1 - TRAIN_SHARE of the frames) and, --buffer-frames on either side of it, a gap; the rest is
@@ -10,8 +11,12 @@ pseudo-labelled (background subtraction and the tracker's temporal consistency,
 services/perception/bootstrap.py; each part on its own) and the detector is fine-tuned on it
 from --init (by default the committed weights). With --unsure, foreground the labeller could
 not box vehicle by vehicle is 'don't care' in training rather than background; with
---max-size-ratio R, so are labels R times a vehicle's size where they stand (groups). On the
-held-out frames, before and after fine-tuning, are reported:
+--max-size-ratio R, so are labels R times a vehicle's size where they stand (groups). With
+--carry-frames C (and --max-gap-frames G), the labeller carries each vehicle's track through
+the frames where its blob touches another's (bootstrap.carry_through_merges): the joined
+blob's label becomes 'don't care' and the carried boxes are the labels (by default 25 and 50;
+0 and 0 give the plain labels). On the held-out
+frames, before and after fine-tuning, are reported:
 
 * the detector's precision and recall at IoU 0.5 against the pseudo-labels of those frames.
   Pseudo-labels are NOT ground truth: they miss vehicles that stand still or whose blobs
@@ -126,11 +131,12 @@ def training_segments(n_frames: int, heldout: tuple[int, int], buffer_frames: in
 def pseudo_label_segments(frames: Sequence[np.ndarray], segments: Sequence[tuple[int, int]],
                           params: BootstrapParams, fps: float):
     """Pseudo-labels of each segment on its own (its own background model), in clip frame
-    numbers, track ids kept apart by segment: (boxes, unsure, groups, kept, dropped)."""
+    numbers, track ids kept apart by segment: (boxes, unsure, groups, kept, dropped,
+    carried)."""
     boxes: dict[int, list] = {}
     unsure: dict[int, list] = {}
     groups: dict[int, list] = {}
-    kept = dropped = 0
+    kept = dropped = carried = 0
     for i, (a, b) in enumerate(segments):
         pl = pseudo_label(iter(frames[a:b]), params, fps=fps)
         for k, rows in pl.boxes.items():
@@ -141,7 +147,8 @@ def pseudo_label_segments(frames: Sequence[np.ndarray], segments: Sequence[tuple
             groups[k + a] = list(rows)
         kept += pl.tracks_kept
         dropped += pl.tracks_dropped
-    return boxes, unsure, groups, kept, dropped
+        carried += pl.carried
+    return boxes, unsure, groups, kept, dropped, carried
 
 
 SEGMENT_ID_STRIDE = 1_000_000
@@ -287,6 +294,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a pseudo-label this many times a vehicle's size where it stands is a "
                          "group and 'don't care' (e.g. 1.6; default "
                          f"{BootstrapParams.max_size_ratio:g}: keep all)")
+    ap.add_argument("--carry-frames", type=int, default=BootstrapParams.carry_frames,
+                    help="carry each pseudo-label track this many frames past its ends while "
+                         "it stays in a foreground blob, so a label that holds another track is "
+                         f"a group (default {BootstrapParams.carry_frames}; 0 with "
+                         "--max-gap-frames 0: the plain labels)")
+    ap.add_argument("--max-gap-frames", type=int, default=BootstrapParams.max_gap_frames,
+                    help="interpolate a pseudo-label track across gaps of at most this many "
+                         f"frames (default {BootstrapParams.max_gap_frames})")
+    ap.add_argument("--carry-perspective", action="store_true",
+                    help="carry tracks in the site's perspective rather than in straight lines")
     ap.add_argument("--unsure", action="store_true",
                     help="the foreground the labeller could not box is 'don't care' in "
                          "training (default: background)")
@@ -299,6 +316,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.steps < 1 or args.minutes <= 0:
         return _error("--steps must be >= 1 and --minutes > 0")
+    if args.max_size_ratio < 0:
+        return _error("--max-size-ratio must be >= 0")
+    if args.carry_frames < 0 or args.max_gap_frames < 0:
+        return _error("--carry-frames and --max-gap-frames must be >= 0")
     clip: Path = args.clip
     if not clip.is_file():
         return _error(f"{clip}: no such clip")
@@ -324,9 +345,9 @@ def main(argv: list[str] | None = None) -> int:
         frames, fps = read_clip(clip, fps, args.max_frames)
     except ClipError as err:
         return _error(str(err))
-    if args.max_size_ratio < 0:
-        return _error("--max-size-ratio must be >= 0")
-    params = BootstrapParams(mask_boxes=mask, max_size_ratio=args.max_size_ratio)
+    params = BootstrapParams(mask_boxes=mask, max_size_ratio=args.max_size_ratio,
+                             carry_frames=args.carry_frames, max_gap_frames=args.max_gap_frames,
+                             perspective_carry=args.carry_perspective)
     if len(frames) < MIN_FRAMES:
         return _error(f"{clip}: {len(frames)} readable frames, at least {MIN_FRAMES} needed")
     n = len(frames)
@@ -339,7 +360,8 @@ def main(argv: list[str] | None = None) -> int:
     log(f"{clip}: {n} frames at {fps:g} fps; frames "
         + ", ".join(f"{a}-{b - 1}" for a, b in segments)
         + f" for pseudo-labels and training, {h0}-{h1} ({h1 - h0 + 1} frames) held out")
-    boxes, unsure, groups, kept, dropped = pseudo_label_segments(frames, segments, params, fps)
+    boxes, unsure, groups, kept, dropped, carried = pseudo_label_segments(frames, segments,
+                                                                          params, fps)
     # 'don't care' in training: the groups taken out of the labels, and with --unsure all the
     # foreground that is not a label
     dont_care = {k: list(v) for k, v in groups.items()}
@@ -352,7 +374,9 @@ def main(argv: list[str] | None = None) -> int:
                                     unsure=dont_care, allowed=allowed)
     n_pos = int((ds.labels[:, 6] > 0.5).sum())
     log(f"pseudo-labels (training part): {kept} tracks kept, "
-        f"{dropped} dropped; dataset {len(ds.frames)} frames "
+        f"{dropped} dropped, {carried} boxes carried through merges, "
+        f"{sum(len(v) for v in groups.values())} group boxes made 'don't care'; "
+        f"dataset {len(ds.frames)} frames "
         f"({ds.frames.shape[2]}x{ds.frames.shape[1]}), {len(ds.pairs)} pairs, {n_pos} boxes, "
         f"{len(ds.labels) - n_pos} don't-care; {time.perf_counter() - t_start:.0f} s")
     if len(ds.pairs) == 0 or n_pos == 0:
@@ -391,7 +415,8 @@ def main(argv: list[str] | None = None) -> int:
                                 "labelled_frames": len(boxes),
                                 "unsure_boxes": sum(len(v) for v in unsure.values()),
                                 "unsure_dont_care": args.unsure,
-                                "group_boxes": sum(len(v) for v in groups.values())},
+                                "group_boxes": sum(len(v) for v in groups.values()),
+                                "carried_boxes": carried},
         "pseudo_labels_heldout": ref_counts,
         "dataset": {"frames": len(ds.frames), "pairs": len(ds.pairs), "boxes": n_pos,
                     "dont_care": len(ds.labels) - n_pos,
