@@ -177,7 +177,8 @@ def test_carrying_stops_where_the_box_leaves_the_foreground_or_the_image():
     blobs = {k: np.array([[0.0, 0.0, 320.0, 240.0]]) for k in range(0, 20)}
     p = BootstrapParams(carry_frames=10, max_gap_frames=0)
     good, extra, _ = carry_through_merges({1: track}, blobs, (240, 320), p)
-    # frame 5 ends at x 320; frame 6 is half out (less than half of it left in the frame)
+    # frame 5's box (300-330) is clipped to 320 with two thirds of it inside; frame 6's has
+    # one third inside, less than half: the carry ends there
     assert sorted(extra) == [5]
     # and with no foreground after its last box, nothing is carried at all
     blobs = {k: (np.array([[0.0, 0.0, 320.0, 240.0]]) if k < 5 else np.zeros((0, 4)))
@@ -213,7 +214,8 @@ def test_on_the_cctv_clip_carrying_splits_groups_of_touching_vehicles():
         labels = np.array([r[1:] for r in carry.boxes.get(k, [])], dtype=float).reshape(-1, 4)
         for g in groups:
             assert any(_inside(b, np.array([g])) >= CARRY_INSIDE for b in labels), (k, g)
-            assert not len(labels) or iou_xyxy(np.array([g]), labels).max() < 0.99, (k, g)
+            # and no label is a copy of it
+            assert not len(labels) or iou_xyxy(np.array([g]), labels).max() < 0.9, (k, g)
     # frame 700, left carriageway: a white car, a van and a dark car touching (L19, L20 of the
     # count reference) are one label without carrying, two inside the group with it
     region = np.array([[60.0, 45.0, 145.0, 95.0]])
@@ -223,3 +225,78 @@ def test_on_the_cctv_clip_carrying_splits_groups_of_touching_vehicles():
 
     assert len(inside(plain)) == 1
     assert len(inside(carry)) == 2
+
+
+def test_ids_do_not_matter_and_short_tracks_are_not_extrapolated():
+    from services.perception.bootstrap import MIN_FIT_OBS, carry_through_merges
+
+    a = _moving((0, 100), 2.0, (20, 14), range(0, 10))
+    b_alone = _moving((40, 100), 0.2, (20, 14), range(0, 10))
+    merged = [(k, np.array([2.0 * k, 100, 40 + 0.2 * k + 20, 114], dtype=float))
+              for k in range(10, 20)]
+    blobs = {k: np.array([box for _, box in (a + b_alone) if _ == k]) for k in range(10)}
+    blobs.update({k: box[None] for k, box in merged})
+    p = BootstrapParams(carry_frames=6, max_gap_frames=0)
+
+    def labels(good):
+        return sorted((k, tuple(np.round(box, 6))) for g in good.values() for k, box in g)
+
+    one, _, groups_one = carry_through_merges({1: a, 2: b_alone + merged}, blobs, (240, 320), p)
+    two, _, groups_two = carry_through_merges({2: a, 1: b_alone + merged}, blobs, (240, 320), p)
+    assert labels(one) == labels(two) and sorted(groups_one) == sorted(groups_two)
+    # a track seen in fewer than MIN_FIT_OBS boxes has no motion to carry
+    short = a[:MIN_FIT_OBS - 1]
+    good, extra, _ = carry_through_merges({1: short}, blobs, (240, 320), p)
+    assert extra == {} and len(good[1]) == MIN_FIT_OBS - 1
+
+
+def test_a_group_whose_vehicle_could_not_be_labelled_inside_it_stays_a_label():
+    from services.perception.bootstrap import carry_through_merges
+
+    # as above, A's blob joins B's at frame 10, but B was seen alone for 3 frames only (too few
+    # to carry it), and a third car C drives half a car left of where A would be carried, so
+    # A's carried box is C's double and is no label; B carried back from its joined boxes is a
+    # copy of the group. So B's joined box holds no vehicle's label: it is given back as B's
+    # label, not left as 'don't care'
+    a = _moving((0, 100), 2.0, (20, 14), range(0, 10))
+    b_alone = _moving((40, 100), 0.2, (20, 14), range(7, 10))
+    merged = [(k, np.array([2.0 * k, 100, 40 + 0.2 * k + 20, 114], dtype=float))
+              for k in range(10, 20)]
+    c = [(k, np.array([2.0 * k - 10, 100, 2.0 * k + 10, 114])) for k in range(10, 20)]
+    blobs = {k: np.array([box for _, box in (a + b_alone) if _ == k]) for k in range(10)}
+    blobs.update({k: np.array([box, c[k - 10][1]]) for k, box in merged})
+    p = BootstrapParams(carry_frames=6, max_gap_frames=0)
+    good, extra, groups = carry_through_merges({1: a, 2: b_alone + merged, 3: c}, blobs,
+                                               (240, 320), p)
+    assert groups == {}
+    assert [k for k, _ in good[1]] == list(range(10))  # A not carried: its box was C's
+    assert [k for k, _ in good[2]] == list(range(7, 20))  # B keeps its joined boxes
+    for k, box in merged:
+        np.testing.assert_allclose(dict(good[2])[k], box)
+    assert extra == {}
+    # without C, A's carried box is the label inside the group, and the group stays out
+    blobs.update({k: box[None] for k, box in merged})
+    good, extra, groups = carry_through_merges({1: a, 2: b_alone + merged}, blobs,
+                                               (240, 320), p)
+    assert sorted(groups) == sorted(extra) == list(range(10, 16))
+    assert all(t == 1 for rows in extra.values() for t, _ in rows)
+
+
+def test_perspective_motion_follows_a_vehicle_at_constant_speed_away_from_the_camera():
+    from services.perception.bootstrap import SizeModel, _motion
+
+    horizon = -15.0
+
+    def box(k):  # depth in rows below the horizon: 1 / depth linear in time (constant speed)
+        d = 1.0 / (1 / 200.0 + 0.0004 * k)
+        x, y2 = 160.0 + 0.3 * d, horizon + d
+        return np.array([x - 0.1 * d, y2 - 0.075 * d, x + 0.1 * d, y2])
+
+    fit = [(k, box(k)) for k in range(8)]
+    motion = _motion(fit, horizon, 400)
+    for k in (-5, 20, 30):
+        np.testing.assert_allclose(motion(k), box(k), atol=1e-6)
+    # a straight line in time falls behind: the vehicle slows in the image as it recedes
+    line = _motion(fit, None, 400)
+    assert abs(line(30)[3] - box(30)[3]) > 5.0
+    assert SizeModel((0.1, 1.5), (0.075, 1.125)).horizon() == pytest.approx(-15.0)

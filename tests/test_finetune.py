@@ -186,7 +186,8 @@ def test_bad_labeller_options_are_exit_code_2_before_any_clip_is_read(tmp_path, 
     clip = tmp_path / "never_read.avi"  # does not exist: the options are checked first
     for opt, msg in ((["--carry-frames", "-1"], "--carry-frames"),
                      (["--max-gap-frames", "-5"], "--max-gap-frames"),
-                     (["--max-size-ratio", "-0.5"], "--max-size-ratio")):
+                     (["--max-size-ratio", "-0.5"], "--max-size-ratio"),
+                     (["--carry-perspective", "--carry-frames", "0"], "--carry-perspective")):
         assert finetune.main(["--clip", str(clip), *opt]) == 2
         err = capsys.readouterr().err
         assert msg in err and str(clip) not in err

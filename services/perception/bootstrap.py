@@ -98,8 +98,9 @@ def colour_embedding(image: np.ndarray, boxes: np.ndarray, bins: int = 8) -> np.
 
 @dataclasses.dataclass
 class PseudoLabels:
-    """frame index -> [(track id, x1, y1, x2, y2)] of the kept tracks; frame index ->
-    [(x1, y1, x2, y2)] of the unsure foreground (blobs that are not a kept box); and counts."""
+    """frame index -> [(track id, x1, y1, x2, y2)] of the kept tracks (with the boxes carried
+    through merges); frame index -> [(x1, y1, x2, y2)] of the unsure foreground (blobs that are
+    not a kept box); frame index -> the group boxes taken out of the labels; and counts."""
 
     boxes: dict[int, list[tuple[int, float, float, float, float]]]
     frames: int
@@ -108,7 +109,8 @@ class PseudoLabels:
     blobs: int
     unsure: dict[int, list[tuple[float, float, float, float]]] = dataclasses.field(
         default_factory=dict)
-    # frame -> boxes (x1, y1, x2, y2) taken out of the labels as groups (max_size_ratio)
+    # frame -> boxes (x1, y1, x2, y2) taken out of the labels as groups (carry_through_merges
+    # and max_size_ratio)
     groups: dict[int, list[tuple[float, float, float, float]]] = dataclasses.field(
         default_factory=dict)
     carried: int = 0  # boxes added by carry_through_merges
@@ -293,6 +295,7 @@ GROUP_AREA = 1.5  # a label holding another track's carried box, and this much l
 FIT_OBS = 8  # steady boxes a track's motion is fitted to at either end (linear in time)
 MIN_FIT_OBS = 4
 CARRY_DUPLICATE_IOU = 0.3  # a carried box overlapping another label this much is that label
+GROUP_COPY_IOU = 0.7  # a carried box overlapping a group this much is the group, not a vehicle
 
 
 def _area(b) -> float:
@@ -308,13 +311,18 @@ def _inside(box: np.ndarray, others: np.ndarray) -> float:
     return float((ix * iy).max() / max(_area(box), 1e-6))
 
 
+PERSPECTIVE_MIN_DEPTH_PX = 3.0  # boxes standing this near the horizon row say too little
+
+
 def _motion(fit: list[tuple[int, np.ndarray]], horizon: float | None, image_h: int):
     """frame -> box for a track's motion fitted to the boxes of fit. With the site's horizon
     row (a flat road, as size_model sees it) the fit is in perspective: a vehicle at constant
     speed has 1 / (bottom row - horizon) linear in time, its box size proportional to (bottom
-    row - horizon), and its centre column linear in it. Boxes cut by the image's bottom edge
-    cannot say where the vehicle stands; with fewer than MIN_FIT_OBS whole boxes, or no
-    horizon, each edge is a straight line in time."""
+    row - horizon), and its centre column linear in it (linear in time instead when the depth
+    hardly changes over the fit, less than 10 %). Boxes cut by the image's bottom edge cannot
+    say where the vehicle stands, nor can boxes within PERSPECTIVE_MIN_DEPTH_PX of the horizon;
+    with fewer than MIN_FIT_OBS other boxes, or no horizon, each edge is a straight line in
+    time."""
     kk = np.array([k for k, _ in fit], dtype=float)
     bb = np.array([b for _, b in fit], dtype=float)
     if horizon is not None:
@@ -345,8 +353,6 @@ def _motion(fit: list[tuple[int, np.ndarray]], horizon: float | None, image_h: i
     coef = np.linalg.lstsq(np.column_stack([kk, np.ones_like(kk)]), bb, rcond=None)[0]
     return lambda frame: coef[0] * frame + coef[1]
 
-
-PERSPECTIVE_MIN_DEPTH_PX = 3.0
 
 
 def _extrapolated(fit: list[tuple[int, np.ndarray]], start: int, step: int,
@@ -483,40 +489,54 @@ def carry_through_merges(good_of: dict[int, list[tuple[int, np.ndarray]]],
         if not found:
             break
     else:
-        preds = {t: _predicted(g, blobs_of, image_hw, p, horizon)[0]
-                 for t, g in good_of.items()}
-    labels: dict[int, list[np.ndarray]] = {}
-    for g in good_of.values():
+        # the rounds ran out: carry only where a track has no box of its own (the groups this
+        # last pass would find stay labels)
+        preds = {}
+        for t, g in good_of.items():
+            own = {k for k, _ in g}
+            preds[t] = {k: b for k, b in _predicted(g, blobs_of, image_hw, p, horizon)[0].items()
+                        if k not in own}
+    at_k: dict[int, list[tuple[int, np.ndarray]]] = {}  # frame -> [(track, label box)]
+    for t, g in good_of.items():
         for k, b in g:
-            labels.setdefault(k, []).append(b)
+            at_k.setdefault(k, []).append((t, b))
+    groups_at = {k: np.array([b for _, b in rows]) for k, rows in flagged.items()}
+    # carried boxes smallest first: a carried box that is another's double, holds another
+    # label (a carry fitted to a group's boxes) or copies a group is not a label
     extra: dict[int, list[tuple[int, np.ndarray]]] = {}
-    for t in sorted(preds):
-        for k in sorted(preds[t]):
-            b = preds[t][k]
-            others = labels.get(k, [])
-            if others and iou_xyxy(b[None], np.array(others)).max() >= CARRY_DUPLICATE_IOU:
-                continue
-            extra.setdefault(k, []).append((t, b))
-            labels.setdefault(k, []).append(b)
+    for _, t, k, b in sorted((_area(b), t, k, b) for t, pr in preds.items()
+                             for k, b in pr.items()):
+        others = [o for _, o in at_k.get(k, [])]
+        if others and (iou_xyxy(b[None], np.array(others)).max() >= CARRY_DUPLICATE_IOU
+                       or any(_holds(b, o) for o in others)):
+            continue
+        if k in groups_at and iou_xyxy(b[None], groups_at[k]).max() >= GROUP_COPY_IOU:
+            continue
+        extra.setdefault(k, []).append((t, b))
+        at_k.setdefault(k, []).append((t, b))
     for k, rows in extra.items():
         for t, b in rows:
             good_of[t].append((k, b))
     # a group none of whose vehicles ended up labelled inside it (its carried box was another
     # label's double, or a later round carried it elsewhere) stays the label it was, in place
-    # of any box carried for its track there
-    for k in list(flagged):
-        inside = np.array(labels.get(k, []), dtype=float).reshape(-1, 4)
-        still = []
-        for t, b in flagged[k]:
-            if any(_inside(c, b[None]) >= CARRY_INSIDE for c in inside):
-                still.append((t, b))
-            else:
+    # of any box carried for its track there; repeated, as a restore can empty another group
+    changed = True
+    while changed:
+        changed = False
+        for k in list(flagged):
+            still = []
+            for t, b in flagged[k]:
+                if any(_inside(c, b[None]) >= CARRY_INSIDE for _, c in at_k.get(k, [])):
+                    still.append((t, b))
+                    continue
+                changed = True
                 good_of[t] = [o for o in good_of[t] if o[0] != k] + [(k, b)]
                 extra[k] = [r for r in extra.get(k, []) if r[0] != t]
-        if still:
-            flagged[k] = still
-        else:
-            del flagged[k]
+                at_k[k] = [r for r in at_k.get(k, []) if r[0] != t] + [(t, b)]
+            if still:
+                flagged[k] = still
+            else:
+                del flagged[k]
     for t in good_of:
         good_of[t].sort(key=lambda o: o[0])
     return good_of, {k: v for k, v in extra.items() if v}, flagged

@@ -320,6 +320,8 @@ def main(argv: list[str] | None = None) -> int:
         return _error("--max-size-ratio must be >= 0")
     if args.carry_frames < 0 or args.max_gap_frames < 0:
         return _error("--carry-frames and --max-gap-frames must be >= 0")
+    if args.carry_perspective and args.carry_frames == 0:
+        return _error("--carry-perspective needs --carry-frames > 0")
     clip: Path = args.clip
     if not clip.is_file():
         return _error(f"{clip}: no such clip")
@@ -408,7 +410,8 @@ def main(argv: list[str] | None = None) -> int:
         "heldout_frame_count": h1 - h0 + 1, "buffer_frames": args.buffer_frames,
         "note": "precision and recall are against pseudo-labels (background subtraction and "
                 "tracking), not ground truth: vehicles they miss count as false alarms, their "
-                "loose blob boxes as misses",
+                "loose blob boxes as misses; the held-out ones come from the same labeller "
+                "(boxes carried through merges, group boxes left out, unless turned off)",
         "init": str(init),
         "bootstrap_params": dataclasses.asdict(params),
         "pseudo_labels_train": {"tracks_kept": kept, "tracks_dropped": dropped,
