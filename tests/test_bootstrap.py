@@ -66,8 +66,7 @@ def test_rendered_clip_pseudo_labels_agree_with_ground_truth():
             t = 120.0 + i / setup.frame_rate_hz
             assert feed.advance_to(t)
             frames.append(renderer.render(feed.states_at(t), t))
-    pl = pseudo_label((f.image for f in frames), BootstrapParams(carry_frames=0, max_gap_frames=0),
-                      fps=setup.frame_rate_hz)
+    pl = pseudo_label((f.image for f in frames), fps=setup.frame_rate_hz)
     tp = fp = 0
     for k, rows in pl.boxes.items():
         gt = np.array([v.box_px for v in frames[k].truth if v.visibility > 0.5]).reshape(-1, 4)
@@ -80,7 +79,9 @@ def test_rendered_clip_pseudo_labels_agree_with_ground_truth():
     assert tp + fp > 200
     assert tp / (tp + fp) >= 0.7, (tp, fp)
     # and so are the boxes carried through merges (the labels the plain run does not have)
-    carry = pseudo_label((f.image for f in frames), fps=setup.frame_rate_hz)  # the default
+    carry = pseudo_label((f.image for f in frames), BootstrapParams(carry_frames=25,
+                                                                    max_gap_frames=50),
+                         fps=setup.frame_rate_hz)
     plain = {(k, tuple(np.round(r[1:], 3))) for k, rows in pl.boxes.items() for r in rows}
     on = off = 0
     for k, rows in carry.boxes.items():
@@ -198,10 +199,10 @@ def test_on_the_cctv_clip_carrying_splits_groups_of_touching_vehicles():
     from services.perception.finetune import read_clip
 
     frames, fps = read_clip(VIDEO / "highway_cctv_320x240_25fps.avi")
-    plain = pseudo_label(iter(frames), BootstrapParams(mask_boxes=(OVERLAY,), carry_frames=0,
-                                                       max_gap_frames=0), fps=fps)
-    carry = pseudo_label(iter(frames), BootstrapParams(mask_boxes=(OVERLAY,)), fps=fps)
-    assert BootstrapParams().carry_frames == 25 and BootstrapParams().max_gap_frames == 50
+    plain = pseudo_label(iter(frames), BootstrapParams(mask_boxes=(OVERLAY,)), fps=fps)
+    carry = pseudo_label(iter(frames), BootstrapParams(mask_boxes=(OVERLAY,), carry_frames=25,
+                                                       max_gap_frames=50), fps=fps)
+    assert BootstrapParams().carry_frames == 0 and BootstrapParams().max_gap_frames == 0
     assert plain.carried == 0 and plain.groups == {}
     assert carry.tracks_kept == plain.tracks_kept
     n_plain = sum(len(v) for v in plain.boxes.values())

@@ -22,10 +22,10 @@ With ``carry_frames`` (and ``max_gap_frames``) set, kept tracks are carried thro
 joined blob as one of them; each track is carried on from its own last steady box (and back
 from its first, and across short gaps) while it stays inside the foreground, and a label that
 holds another vehicle's carried box is a group, 'don't care' in training, with the carried
-boxes as labels in its place. On by default: cross-fitted on the CCTV clip's hand count, it
-found more crossings than the plain labels in each of three training seeds, and kept as many
-or more vehicles on one track, with a few more doubled (docs/PERCEPTION.md); ``carry_frames=0,
-max_gap_frames=0`` gives the plain labels.
+boxes as labels in its place. Off by default: cross-fitted on the CCTV clip's hand count
+(carry_frames=25, max_gap_frames=50), it found more crossings than the plain labels in every
+training seed, but kept no more vehicles on one track beyond the seeds' noise, and doubled
+more (docs/PERCEPTION.md).
 
 What this cannot do, and the fine-tuned detector then inherits: vehicles that stand still
 (they melt into the background), two vehicles whose blobs touch for longer than a carry (one
@@ -69,11 +69,11 @@ class BootstrapParams:
     max_size_ratio: float = 0.0
     # carrying kept tracks through merges (carry_through_merges): a track's box is carried at
     # most carry_frames on from its steady boxes and interpolated across gaps of at most
-    # max_gap_frames, wherever it stays inside a foreground blob; 0 and 0 turn it off (the
-    # labels before it: fewer CCTV crossings found in each of three training seeds,
-    # docs/PERCEPTION.md)
-    carry_frames: int = 25
-    max_gap_frames: int = 50
+    # max_gap_frames, wherever it stays inside a foreground blob; 0 and 0 (the default) turn it
+    # off. 25 and 50 were measured on the CCTV clip: more crossings found in every training
+    # seed, but as many vehicles on one track and more doubled (docs/PERCEPTION.md)
+    carry_frames: int = 0
+    max_gap_frames: int = 0
     # carry in the site's perspective (size_model's horizon) instead of each box edge in a
     # straight line; on rendered video with truth the straight lines were the closer
     perspective_carry: bool = False

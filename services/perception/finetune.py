@@ -14,8 +14,8 @@ not box vehicle by vehicle is 'don't care' in training rather than background; w
 --max-size-ratio R, so are labels R times a vehicle's size where they stand (groups). With
 --carry-frames C (and --max-gap-frames G), the labeller carries each vehicle's track through
 the frames where its blob touches another's (bootstrap.carry_through_merges): the joined
-blob's label becomes 'don't care' and the carried boxes are the labels (by default 25 and 50;
-0 and 0 give the plain labels). On the held-out
+blob's label becomes 'don't care' and the carried boxes are the labels (off by default; 25
+and 50 were measured, docs/PERCEPTION.md). On the held-out
 frames, before and after fine-tuning, are reported:
 
 * the detector's precision and recall at IoU 0.5 against the pseudo-labels of those frames.
@@ -297,11 +297,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--carry-frames", type=int, default=BootstrapParams.carry_frames,
                     help="carry each pseudo-label track this many frames past its ends while "
                          "it stays in a foreground blob, so a label that holds another track is "
-                         f"a group (default {BootstrapParams.carry_frames}; 0 with "
-                         "--max-gap-frames 0: the plain labels)")
+                         f"a group (e.g. 25; default {BootstrapParams.carry_frames}: off)")
     ap.add_argument("--max-gap-frames", type=int, default=BootstrapParams.max_gap_frames,
                     help="interpolate a pseudo-label track across gaps of at most this many "
-                         f"frames (default {BootstrapParams.max_gap_frames})")
+                         f"frames (e.g. 50; default {BootstrapParams.max_gap_frames}: off)")
     ap.add_argument("--carry-perspective", action="store_true",
                     help="carry tracks in the site's perspective rather than in straight lines")
     ap.add_argument("--unsure", action="store_true",
@@ -411,7 +410,7 @@ def main(argv: list[str] | None = None) -> int:
         "note": "precision and recall are against pseudo-labels (background subtraction and "
                 "tracking), not ground truth: vehicles they miss count as false alarms, their "
                 "loose blob boxes as misses; the held-out ones come from the same labeller "
-                "(boxes carried through merges, group boxes left out, unless turned off)",
+                "(with --carry-frames, boxes carried through merges and group boxes left out)",
         "init": str(init),
         "bootstrap_params": dataclasses.asdict(params),
         "pseudo_labels_train": {"tracks_kept": kept, "tracks_dropped": dropped,
