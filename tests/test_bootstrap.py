@@ -125,18 +125,23 @@ def _moving(start, velocity, size, frames):
                          dtype=float)) for k in frames]
 
 
-def test_a_label_that_holds_a_merged_neighbour_becomes_a_group_and_both_are_carried():
-    from services.perception.bootstrap import carry_through_merges
-
-    # car A drives right at 2 px/frame, car B stands just ahead in the next lane's image
-    # position; from frame 10 their blobs touch: the labeller's tracker loses A and follows the
-    # joined blob as B (a 'steady' box twice B's size)
+def _joining_pair(b_frames=range(0, 10)):
+    """Car A drives right at 2 px/frame, car B stands just ahead in the next lane's image
+    position; from frame 10 their blobs touch: the labeller's tracker loses A and follows the
+    joined blob as B (a 'steady' box twice B's size). (A, B alone, B joined, blobs)."""
     a = _moving((0, 100), 2.0, (20, 14), range(0, 10))
-    b_alone = _moving((40, 100), 0.2, (20, 14), range(0, 10))
+    b_alone = _moving((40, 100), 0.2, (20, 14), b_frames)
     merged = [(k, np.array([2.0 * k, 100, 40 + 0.2 * k + 20, 114], dtype=float))
               for k in range(10, 20)]
     blobs = {k: np.array([box for _, box in (a + b_alone) if _ == k]) for k in range(10)}
     blobs.update({k: box[None] for k, box in merged})
+    return a, b_alone, merged, blobs
+
+
+def test_a_label_that_holds_a_merged_neighbour_becomes_a_group_and_both_are_carried():
+    from services.perception.bootstrap import carry_through_merges
+
+    a, b_alone, merged, blobs = _joining_pair()
     p = BootstrapParams(carry_frames=6, max_gap_frames=0)
     good, extra, groups = carry_through_merges({1: a, 2: b_alone + merged}, blobs, (240, 320), p)
     # B's joined boxes that hold A's carried box are groups, out of B's labels
@@ -231,12 +236,7 @@ def test_on_the_cctv_clip_carrying_splits_groups_of_touching_vehicles():
 def test_ids_do_not_matter_and_short_tracks_are_not_extrapolated():
     from services.perception.bootstrap import MIN_FIT_OBS, carry_through_merges
 
-    a = _moving((0, 100), 2.0, (20, 14), range(0, 10))
-    b_alone = _moving((40, 100), 0.2, (20, 14), range(0, 10))
-    merged = [(k, np.array([2.0 * k, 100, 40 + 0.2 * k + 20, 114], dtype=float))
-              for k in range(10, 20)]
-    blobs = {k: np.array([box for _, box in (a + b_alone) if _ == k]) for k in range(10)}
-    blobs.update({k: box[None] for k, box in merged})
+    a, b_alone, merged, blobs = _joining_pair()
     p = BootstrapParams(carry_frames=6, max_gap_frames=0)
 
     def labels(good):
@@ -259,12 +259,8 @@ def test_a_group_whose_vehicle_could_not_be_labelled_inside_it_stays_a_label():
     # A's carried box is C's double and is no label; B carried back from its joined boxes is a
     # copy of the group. So B's joined box holds no vehicle's label: it is given back as B's
     # label, not left as 'don't care'
-    a = _moving((0, 100), 2.0, (20, 14), range(0, 10))
-    b_alone = _moving((40, 100), 0.2, (20, 14), range(7, 10))
-    merged = [(k, np.array([2.0 * k, 100, 40 + 0.2 * k + 20, 114], dtype=float))
-              for k in range(10, 20)]
+    a, b_alone, merged, blobs = _joining_pair(b_frames=range(7, 10))
     c = [(k, np.array([2.0 * k - 10, 100, 2.0 * k + 10, 114])) for k in range(10, 20)]
-    blobs = {k: np.array([box for _, box in (a + b_alone) if _ == k]) for k in range(10)}
     blobs.update({k: np.array([box, c[k - 10][1]]) for k, box in merged})
     p = BootstrapParams(carry_frames=6, max_gap_frames=0)
     good, extra, groups = carry_through_merges({1: a, 2: b_alone + merged, 3: c}, blobs,
