@@ -268,7 +268,6 @@ def size_model(boxes, min_boxes: int = 50, rounds: int = 5, band: float = 0.3
     return SizeModel(fits[0], fits[1])
 
 
-
 def _steady(obs: list[tuple[int, np.ndarray]], p: BootstrapParams
             ) -> list[tuple[int, np.ndarray]]:
     """The observations whose box area is near the track's running median: a blob that merged
@@ -352,7 +351,6 @@ def _motion(fit: list[tuple[int, np.ndarray]], horizon: float | None, image_h: i
             return at
     coef = np.linalg.lstsq(np.column_stack([kk, np.ones_like(kk)]), bb, rcond=None)[0]
     return lambda frame: coef[0] * frame + coef[1]
-
 
 
 def _extrapolated(fit: list[tuple[int, np.ndarray]], start: int, step: int,

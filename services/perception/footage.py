@@ -26,6 +26,7 @@ import dataclasses
 import json
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +61,11 @@ class _Scaled:
                           np.asarray(d.classes, int), np.asarray(d.embeddings, np.float32))
 
 
+def _track_lengths(rows: dict[int, list]) -> Counter:
+    """Track id -> frames it is in, from frame -> [(track id, ...)] rows."""
+    return Counter(r[0] for rs in rows.values() for r in rs)
+
+
 def run_clip(path: Path, detector, mask=(), fps: float | None = None,
              sheet: Path | None = None, sheet_frames: int = 12,
              reference: xing.Reference | None = None, heldout_from: int | None = None,
@@ -80,10 +86,7 @@ def run_clip(path: Path, detector, mask=(), fps: float | None = None,
         outs = tracker.update(d, f.t_ns / 1e9)
         cpu.append(time.process_time() - c0)
         rows[f.index] = [(o.track_id, *o.box) for o in outs]
-    lengths: dict[int, int] = {}
-    for rs in rows.values():
-        for r in rs:
-            lengths[r[0]] = lengths.get(r[0], 0) + 1
+    lengths = _track_lengths(rows)
     out = {
         "clip": path.name, "frames": len(frames), "fps": src.fps,
         "tracks": len(lengths),
@@ -98,10 +101,7 @@ def run_clip(path: Path, detector, mask=(), fps: float | None = None,
     }
     if pseudo_labels:
         pl = pseudo_label(iter(frames), BootstrapParams(mask_boxes=tuple(mask)), fps=src.fps)
-        pl_len: dict[int, int] = {}
-        for rs in pl.boxes.values():
-            for r in rs:
-                pl_len[r[0]] = pl_len.get(r[0], 0) + 1
+        pl_len = _track_lengths(pl.boxes)
         out["pseudo_label_tracks"] = pl.tracks_kept
         out["pseudo_label_length_median_frames"] = (
             float(np.median(list(pl_len.values()))) if pl_len else 0.0)
