@@ -146,8 +146,21 @@ def test_fine_tune_from_the_committed_weights_is_reproducible(site_ds):
 @needs_clip
 def test_site_command_writes_loadable_weights_and_a_report(tmp_path, capsys):
     out = tmp_path / "site"
+    # one hand-boxed frame in the training part, one in the held-out part (a made-up box: this
+    # checks the plumbing, not the boxes)
+    boxes = tmp_path / "boxes.toml"
+    boxes.write_text(f'clip = "{CLIP.name}"\n[[frame]]\nindex = 40\nboxes = [[1, 100, 100, '
+                     '130, 120]]\n[[frame]]\nindex = 120\nboxes = [[1, 100, 100, 130, 120]]\n'
+                     'ignore = [[250, 0, 320, 30]]\n')
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[frame]]\nindex = 40\nboxes = [[1, 300, 100, 330, 120]]\n')
+    assert finetune.main(["--clip", str(CLIP), "--out", str(out), "--max-frames", "150",
+                          "--boxes", str(bad)]) == 2
+    assert f"{bad}: frame 40: box [300.0, 100.0, 330.0, 120.0] lies outside the 320x240 frame" \
+        in capsys.readouterr().err
+    assert not out.exists()
     rc = finetune.main(["--clip", str(CLIP), "--out", str(out), "--steps", "3",
-                        "--max-frames", "150", "--seed", "1"])
+                        "--max-frames", "150", "--seed", "1", "--boxes", str(boxes)])
     assert rc == 0
     det = Detector(out / WEIGHTS_FILE)
     assert len(det.detect(np.zeros((96, 160, 3), np.uint8)).scores) >= 0
@@ -159,8 +172,16 @@ def test_site_command_writes_loadable_weights_and_a_report(tmp_path, capsys):
         assert 0.0 <= d["precision"] <= 1.0 and 0.0 <= d["recall"] <= 1.0
         assert report[side]["frames"] == 45
     assert "not ground truth" in report["note"]
+    assert report["hand_boxes"]["trained_on"] == [40]
+    assert report["hand_boxes"]["held_out"] == [120]
+    for side in ("before", "after"):
+        h = report[side]["hand_boxes"]
+        assert h["frames"] == [120] and h["boxes"] == 1
+        d = h["iou_0.5"]
+        assert d["true_positives"] + d["false_negatives"] == 1
     text = capsys.readouterr().out
     assert "NOT ground truth" in text and "before" in text and "after" in text
+    assert "hand boxes" in text and "1 frames trained on, 1 held out" in text
 
 
 def test_a_missing_clip_or_weights_is_exit_code_2_naming_the_file(tmp_path, capsys):
@@ -187,7 +208,10 @@ def test_bad_labeller_options_are_exit_code_2_before_any_clip_is_read(tmp_path, 
     for opt, msg in ((["--carry-frames", "-1"], "--carry-frames"),
                      (["--max-gap-frames", "-5"], "--max-gap-frames"),
                      (["--max-size-ratio", "-0.5"], "--max-size-ratio"),
-                     (["--carry-perspective", "--carry-frames", "0"], "--carry-perspective")):
+                     (["--carry-perspective", "--carry-frames", "0"], "--carry-perspective"),
+                     (["--boxes-repeat", "0"], "--boxes-repeat"),
+                     (["--boxes", str(tmp_path / "none.toml")], "none.toml"),
+                     (["--boxes", "b.toml", "--no-boxes"], "--no-boxes")):
         assert finetune.main(["--clip", str(clip), *opt]) == 2
         err = capsys.readouterr().err
         assert msg in err and str(clip) not in err

@@ -114,3 +114,20 @@ def test_site_folds_checks_the_options_it_passes_on_before_any_fold_starts(tmp_p
     assert sitefolds.main(["--clip", str(clip), "--out", str(out), "--heldout", "0:10"]) == 2
     assert "--heldout is set by site-folds" in capsys.readouterr().err
     assert not out.exists()  # nothing was started
+
+
+def test_site_folds_names_a_bad_hand_box_file_before_any_fold_starts(tmp_path, capsys):
+    from pathlib import Path
+
+    clip = Path(__file__).resolve().parents[2] / "shared" / "data" / "video" / \
+        "highway_cctv_320x240_25fps.avi"
+    if not clip.is_file():
+        pytest.skip("the shared CCTV clip is absent")
+    bad = tmp_path / "boxes.toml"
+    bad.write_text('[[frame]]\nindex = 10\nboxes = [[1, 300, 100, 330, 120]]\n')
+    out = tmp_path / "folds"
+    assert sitefolds.main(["--clip", str(clip), "--score-boxes", str(bad),
+                           "--out", str(out)]) == 2
+    assert f"{bad}: frame 10: box [300.0, 100.0, 330.0, 120.0] lies outside the 320x240" \
+        in capsys.readouterr().err
+    assert not out.exists()

@@ -3,7 +3,8 @@
     python -m services.perception.finetune --clip VIDEO [--out DIR] [--init WEIGHTS]
         [--steps N] [--minutes M] [--seed S] [--heldout FIRST:LAST] [--buffer-frames B]
         [--unsure] [--max-size-ratio R] [--carry-frames C] [--max-gap-frames G]
-        [--carry-perspective] [--mask X1,Y1,X2,Y2] [--fps F] [--max-frames N]
+        [--carry-perspective] [--boxes FILE] [--boxes-repeat R] [--mask X1,Y1,X2,Y2]
+        [--fps F] [--max-frames N]
 
 The clip is split in time: a held-out part (--heldout FIRST:LAST, by default the last
 1 - TRAIN_SHARE of the frames) and, --buffer-frames on either side of it, a gap; the rest is
@@ -15,8 +16,11 @@ not box vehicle by vehicle is 'don't care' in training rather than background; w
 --carry-frames C (and --max-gap-frames G), the labeller carries each vehicle's track through
 the frames where its blob touches another's (bootstrap.carry_through_merges): the joined
 blob's label becomes 'don't care' and the carried boxes are the labels (off by default; 25
-and 50 were measured, docs/PERCEPTION.md). On the held-out
-frames, before and after fine-tuning, are reported:
+and 50 were measured, docs/PERCEPTION.md). With --boxes FILE (services/perception/handboxes.py),
+frames boxed by hand replace the pseudo-labels where they lie in the training part (each paired
+with itself --boxes-repeat times) and are the ground truth the detector is scored against where
+they lie in the held-out part. On the held-out frames, before and after fine-tuning, are
+reported:
 
 * the detector's precision and recall at IoU 0.5 against the pseudo-labels of those frames.
   Pseudo-labels are NOT ground truth: they miss vehicles that stand still or whose blobs
@@ -48,7 +52,9 @@ import numpy as np
 import torch
 
 from services.perception.bootstrap import BootstrapParams, pseudo_label
+from services.perception.crossings import REFERENCE_DIR
 from services.perception.footage import CLIPS, MIN_CROSSING_FRAMES, TRAIN_WIDTH_PX
+from services.perception.handboxes import HandBoxError, HandBoxes, load_hand_boxes
 from services.perception.model import (
     SCORE_THRESHOLD,
     TORCHSCRIPT_FILE,
@@ -84,6 +90,9 @@ DEFAULT_MINUTES = 8.0
 SWEEP_THRESHOLDS = (0.2, 0.3, 0.4, 0.5)
 IOUS = (0.5, 0.3)
 MIN_FRAMES = 100  # the background model's warm-up and a few tracks on either side of the split
+# A hand-boxed frame is paired with itself this many times among the ~1 pseudo-labelled pair
+# per 2 frames of the training part (train.Dataset.from_pseudo_labels).
+HAND_REPEAT = 4
 
 
 class ClipError(Exception):
@@ -187,15 +196,7 @@ def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
         cpu.append(time.process_time() - c0)
         rows = table.get(k, np.zeros((0, 6)))
         gt = to_detector_px(rows[:, 1:5], image.shape[:2], big.shape[:2])
-        required = rows[:, 5] > 0.5
-        for (iou, thr), c in counts.items():
-            keep = d.scores >= thr
-            matched, counted = match_detections(d.boxes[keep], d.scores[keep], gt, required,
-                                                iou)
-            hits = (matched >= 0) & counted
-            c[0] += int(hits.sum())
-            c[1] += int((counted & (matched < 0)).sum())
-            c[2] += int(required.sum()) - int(hits.sum())
+        _count(counts, d, gt, rows[:, 5] > 0.5)
         # The tracker as `rampguide eval footage` and the perception service feed it: the
         # detections at the tracker's low_score, in the frame's own pixels (footage._Scaled
         # divides by the scale).
@@ -208,19 +209,14 @@ def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
         for o in outs:
             lengths[o.track_id] = lengths.get(o.track_id, 0) + 1
 
-    def pr(c: list[int]) -> dict[str, Any]:
-        tp, fp, fn = c
-        return {"precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1),
-                "true_positives": tp, "false_positives": fp, "false_negatives": fn}
-
     n = end - first
     return {
         "weights": str(weights),
         "frames": n,
         "detector": {
             "score_threshold": SCORE_THRESHOLD,
-            **{f"iou_{iou:g}": pr(counts[(iou, SCORE_THRESHOLD)]) for iou in IOUS},
-            "by_score_threshold_iou_0.5": {f"{thr:g}": pr(counts[(0.5, thr)])
+            **{f"iou_{iou:g}": _pr(counts[(iou, SCORE_THRESHOLD)]) for iou in IOUS},
+            "by_score_threshold_iou_0.5": {f"{thr:g}": _pr(counts[(0.5, thr)])
                                            for thr in SWEEP_THRESHOLDS},
             "cpu_ms_per_frame_median": float(np.median(cpu) * 1e3) if cpu else 0.0,
         },
@@ -234,6 +230,44 @@ def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
             "boxes_per_frame": boxes_seen / max(n, 1),
         },
     }
+
+
+def hand_box_scores(weights: Path, frames: Sequence[np.ndarray], hand: HandBoxes,
+                    indices: Sequence[int]) -> dict[str, Any]:
+    """The detector against the hand boxes of the given frames (ground truth; their ignore
+    areas 'don't care'): hits, false alarms and misses per IoU and score threshold."""
+    detector = Detector(weights, score_threshold=min(SWEEP_THRESHOLDS))
+    counts = {(iou, thr): [0, 0, 0] for iou in IOUS for thr in SWEEP_THRESHOLDS}
+    for k in indices:
+        fb = hand.frames[k]
+        big = upscale_frame(frames[k], TRAIN_WIDTH_PX)
+        d = detector.detect(big)
+        gt = to_detector_px(np.vstack([fb.boxes, fb.ignore]).reshape(-1, 4),
+                            frames[k].shape[:2], big.shape[:2])
+        _count(counts, d, gt, np.arange(len(gt)) < len(fb.boxes))
+    return {"frames": list(indices), "boxes": int(sum(len(hand.frames[k].boxes)
+                                                     for k in indices)),
+            **{f"iou_{iou:g}": _pr(counts[(iou, SCORE_THRESHOLD)]) for iou in IOUS},
+            "by_score_threshold_iou_0.5": {f"{thr:g}": _pr(counts[(0.5, thr)])
+                                           for thr in SWEEP_THRESHOLDS}}
+
+
+def _count(counts: dict[tuple[float, float], list[int]], d: Any, gt: np.ndarray,
+           required: np.ndarray) -> None:
+    """Adds one frame's hits, false alarms and misses per (IoU, score threshold)."""
+    for (iou, thr), c in counts.items():
+        keep = d.scores >= thr
+        matched, counted = match_detections(d.boxes[keep], d.scores[keep], gt, required, iou)
+        hits = (matched >= 0) & counted
+        c[0] += int(hits.sum())
+        c[1] += int((counted & (matched < 0)).sum())
+        c[2] += int(required.sum()) - int(hits.sum())
+
+
+def _pr(c: Sequence[int]) -> dict[str, Any]:
+    tp, fp, fn = c
+    return {"precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1),
+            "true_positives": tp, "false_positives": fp, "false_negatives": fn}
 
 
 def _reference_counts(table: Mapping[int, np.ndarray], first: int, n_frames: int
@@ -252,6 +286,13 @@ def _reference_counts(table: Mapping[int, np.ndarray], first: int, n_frames: int
             "boxes": boxes,
             "frames_with_labels": sum(1 for k in range(first, n_frames)
                                       if k in table and (table[k][:, 5] > 0.5).any())}
+
+
+def clip_hand_boxes(clip_name: str) -> Path | None:
+    """The hand boxes committed for a clip (services/perception/reference/<stem>.boxes.toml),
+    or None."""
+    path = REFERENCE_DIR / f"{Path(clip_name).stem}.boxes.toml"
+    return path if path.is_file() else None
 
 
 def _mask_arg(text: str) -> tuple[int, int, int, int]:
@@ -306,6 +347,17 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--unsure", action="store_true",
                     help="the foreground the labeller could not box is 'don't care' in "
                          "training (default: background)")
+    ap.add_argument("--boxes", type=Path, default=None, metavar="FILE",
+                    help="frames of the clip boxed by hand (services/perception/handboxes.py): "
+                         "in training frames they replace the pseudo-labels, in held-out "
+                         "frames the detector is scored against them (ground truth); default "
+                         "the clip's <stem>.boxes.toml in services/perception/reference/ if "
+                         "there is one")
+    ap.add_argument("--no-boxes", action="store_true",
+                    help="use no hand boxes, not even the clip's own (pseudo-labels alone)")
+    ap.add_argument("--boxes-repeat", type=int, default=HAND_REPEAT,
+                    help="times each hand-boxed frame is in the training pairs (default "
+                         f"{HAND_REPEAT})")
     ap.add_argument("--max-frames", type=int, default=None,
                     help="use only the first N frames of the clip (quick checks)")
     return ap
@@ -321,6 +373,12 @@ def main(argv: list[str] | None = None) -> int:
         return _error("--carry-frames and --max-gap-frames must be >= 0")
     if args.carry_perspective and args.carry_frames == 0:
         return _error("--carry-perspective needs --carry-frames > 0")
+    if args.boxes_repeat < 1:
+        return _error("--boxes-repeat must be >= 1")
+    if args.boxes is not None and args.no_boxes:
+        return _error("--boxes and --no-boxes exclude each other")
+    if args.boxes is not None and not args.boxes.is_file():
+        return _error(f"{args.boxes}: no such hand-box file")
     clip: Path = args.clip
     if not clip.is_file():
         return _error(f"{clip}: no such clip")
@@ -352,6 +410,17 @@ def main(argv: list[str] | None = None) -> int:
     if len(frames) < MIN_FRAMES:
         return _error(f"{clip}: {len(frames)} readable frames, at least {MIN_FRAMES} needed")
     n = len(frames)
+    hand: HandBoxes | None = None
+    boxes_file = None if args.no_boxes else (args.boxes or clip_hand_boxes(clip.name))
+    if boxes_file is not None:
+        try:
+            # with --max-frames, frames past the part read are left out rather than wrong
+            hand = load_hand_boxes(boxes_file, frames[0].shape[:2],
+                                   None if args.max_frames is not None else n, clip.name)
+            hand = dataclasses.replace(hand, frames={k: v for k, v in hand.frames.items()
+                                                     if k < n})
+        except HandBoxError as err:
+            return _error(str(err))
     h0, h1 = args.heldout if args.heldout is not None else (split_index(n), n - 1)
     try:
         segments = training_segments(n, (h0, h1), args.buffer_frames)
@@ -372,7 +441,15 @@ def main(argv: list[str] | None = None) -> int:
     pl_all = pseudo_label(iter(frames), params, fps=fps)
     reference = pseudo_label_table(pl_all.boxes, n)  # only the held-out frames are scored
     ds = Dataset.from_pseudo_labels(frames, boxes, width_px=TRAIN_WIDTH_PX,
-                                    unsure=dont_care, allowed=allowed)
+                                    unsure=dont_care, allowed=allowed,
+                                    hand=hand.frames if hand else None,
+                                    hand_repeat=args.boxes_repeat)
+    hand_train = sorted(k for k in (hand.frames if hand else {}) if allowed[k])
+    hand_heldout = sorted(k for k in (hand.frames if hand else {}) if h0 <= k <= h1)
+    if hand is not None:
+        log(f"hand boxes ({hand.source}): {len(hand.frames)} frames, {hand.boxes_total()} "
+            f"boxes; {len(hand_train)} frames trained on, {len(hand_heldout)} held out and "
+            f"scored, {len(hand.frames) - len(hand_train) - len(hand_heldout)} in the buffer")
     n_pos = int((ds.labels[:, 6] > 0.5).sum())
     log(f"pseudo-labels (training part): {kept} tracks kept, "
         f"{dropped} dropped, {carried} boxes carried through merges, "
@@ -386,6 +463,8 @@ def main(argv: list[str] | None = None) -> int:
 
     log("scoring the initial weights on the held-out part")
     before = heldout_scores(init, frames, reference, h0, fps, h1)
+    if hand_heldout:
+        before["hand_boxes"] = hand_box_scores(init, frames, hand, hand_heldout)
     tcfg = dataclasses.replace(FINETUNE, steps=args.steps, seed=args.seed)
     log(f"fine-tuning {tcfg.steps} steps of {tcfg.pairs_per_batch} frame pairs from {init} "
         f"(lr {tcfg.lr:g}), at most {args.minutes:g} min, {tcfg.threads} thread")
@@ -398,6 +477,8 @@ def main(argv: list[str] | None = None) -> int:
     export_torchscript(res.model, out / TORCHSCRIPT_FILE)
     log("scoring the fine-tuned weights on the held-out part")
     after = heldout_scores(weights, frames, reference, h0, fps, h1)
+    if hand_heldout:
+        after["hand_boxes"] = hand_box_scores(weights, frames, hand, hand_heldout)
 
     last = res.history[-50:]
     report = {
@@ -419,6 +500,9 @@ def main(argv: list[str] | None = None) -> int:
                                 "unsure_dont_care": args.unsure,
                                 "group_boxes": sum(len(v) for v in groups.values()),
                                 "carried_boxes": carried},
+        "hand_boxes": None if hand is None else {
+            "file": hand.source, "frames": len(hand.frames), "boxes": hand.boxes_total(),
+            "trained_on": hand_train, "held_out": hand_heldout, "repeat": args.boxes_repeat},
         "pseudo_labels_heldout": ref_counts,
         "dataset": {"frames": len(ds.frames), "pairs": len(ds.pairs), "boxes": n_pos,
                     "dont_care": len(ds.labels) - n_pos,
@@ -447,6 +531,14 @@ def main(argv: list[str] | None = None) -> int:
             f"({d['true_positives']} hits, {d['false_positives']} false alarms, "
             f"{d['false_negatives']} misses); tracker {t['tracks']} tracks, "
             f"{t['tracks_crossing']} of >= {MIN_CROSSING_FRAMES} frames")
+    if hand_heldout:
+        log(f"detector vs the hand boxes of {len(hand_heldout)} held-out frames (ground "
+            f"truth), IoU 0.5, score >= {SCORE_THRESHOLD:g}:")
+        for name, r in (("before", before), ("after", after)):
+            d = r["hand_boxes"]["iou_0.5"]
+            log(f"  {name:6s} precision {d['precision']:.3f} recall {d['recall']:.3f} "
+                f"({d['true_positives']} hits, {d['false_positives']} false alarms, "
+                f"{d['false_negatives']} misses)")
     log(f"wrote {weights}, {out / TORCHSCRIPT_FILE}, {out / REPORT_FILE}")
     return 0
 

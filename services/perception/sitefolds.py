@@ -2,7 +2,8 @@
 camera on footage it was not trained on?
 
     python -m services.perception.sitefolds --clip VIDEO [--folds K] [--buffer-frames B]
-        [--steps N] [--minutes M] [--seed S] [--jobs J] [--out DIR] [train site options]
+        [--steps N] [--minutes M] [--seed S] [--jobs J] [--out DIR] [--score-boxes FILE]
+        [--reuse] [train site options, e.g. --boxes FILE]
 
 A site fine-tune (`rampguide train site`) learns from the site's own unlabelled video, so
 scoring it on the frames it trained on says little. This cross-fits it: the clip is cut into
@@ -13,6 +14,12 @@ count-line crossings (services/perception/crossings.py, against the clip's hand-
 reference). The parts' counts are summed: every counted crossing is scored by weights that never
 saw its frames. A vehicle whose two crossings fall in different parts is scored at each line
 but not as a vehicle carried from line to line.
+
+Where the clip has hand boxes (--score-boxes, by default services/perception/reference/
+<clip stem>.boxes.toml), each fold's detector is also scored against those of the frames it
+held out: precision and recall against ground truth, summed over the folds. Training uses the
+hand boxes only when `--boxes FILE` is passed on to train site; its held-out part and buffer
+leave out the hand frames there, as they do the rest.
 
 The initial weights (--init, by default the committed rendered-only ones) are scored on the same
 parts for comparison. Written to --out: fold-K/ (each fold's weights and site.json), folds.json
@@ -32,7 +39,8 @@ from typing import Any
 
 from services.perception import crossings as xing
 from services.perception.footage import CLIPS, run_clip
-from services.perception.model import WEIGHTS_DIR, WEIGHTS_FILE
+from services.perception.handboxes import HandBoxError, load_hand_boxes
+from services.perception.model import SCORE_THRESHOLD, WEIGHTS_DIR, WEIGHTS_FILE
 from services.perception.train import ROOT
 
 __all__ = ["add_scores", "fold_windows", "main", "reusable"]
@@ -94,6 +102,34 @@ def _score_weights(weights: Path, clip: Path, ref: xing.Reference,
     return [xing.score(ref, got, frames=r["frames"], window=w) for w in windows]
 
 
+def hand_box_totals(parts: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Detector scores against hand boxes (finetune.hand_box_scores), summed over the folds'
+    held-out frames; None when there are none."""
+    parts = [p for p in parts if p and p["frames"]]
+    if not parts:
+        return None
+    out: dict[str, Any] = {"frames": sum(len(p["frames"]) for p in parts),
+                           "boxes": sum(p["boxes"] for p in parts)}
+    for key in ("iou_0.5", "iou_0.3"):
+        tp, fp, fn = (sum(p[key][k] for p in parts)
+                      for k in ("true_positives", "false_positives", "false_negatives"))
+        out[key] = {"precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1),
+                    "true_positives": tp, "false_positives": fp, "false_negatives": fn}
+    return out
+
+
+def _shown(path: str) -> str:
+    """A path as the tables show it: relative to the repository when inside it."""
+    p = Path(path).resolve()
+    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(p)
+
+
+def _hand_line(name: str, h: dict[str, Any]) -> str:
+    a, b = h["iou_0.5"], h["iou_0.3"]
+    return (f"| {name} | {h['frames']} | {h['boxes']} | {a['precision']:.2f} / {a['recall']:.2f}"
+            f" | {b['precision']:.2f} / {b['recall']:.2f} |")
+
+
 def _line(name: str, s: dict[str, Any]) -> str:
     t, v = s["totals"], s["through"]
     return (f"| {name} | {v['vehicles']} | {v['one_track']} | {v['split']} | {v['missed']} | "
@@ -126,6 +162,12 @@ def main(argv: list[str] | None = None) -> int:
                                                         "each)")
     ap.add_argument("--out", type=Path, default=None,
                     help="default out/perception-site/<clip stem>-folds")
+    ap.add_argument("--score-boxes", type=Path, default=None, metavar="FILE",
+                    help="hand boxes (services/perception/handboxes.py) the folds' detectors "
+                         "are scored against in the frames they hold out (default: the clip's "
+                         "<stem>.boxes.toml in services/perception/reference/, if there is "
+                         "one); training uses hand boxes only with `--boxes FILE`, passed on "
+                         "to train site")
     ap.add_argument("--reuse", action="store_true",
                     help="keep the folds' weights already in --out whose site.json holds out "
                          "the same frames with the same buffer, and only score them (after a "
@@ -136,7 +178,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {args.clip}: no such clip", file=sys.stderr)
         return 2
     # the rest goes to every fold's `train site`: checked here, before any fold starts
-    from services.perception.finetune import ClipError, build_parser, read_clip
+    from services.perception.finetune import (
+        ClipError,
+        build_parser,
+        clip_hand_boxes,
+        hand_box_scores,
+        read_clip,
+    )
 
     try:
         build_parser().parse_args(["--clip", str(clip), *extra])
@@ -163,10 +211,19 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --jobs must be >= 1 and --buffer-frames >= 0", file=sys.stderr)
         return 2
     try:
-        n_frames = len(read_clip(clip, CLIPS.get(clip.name, {}).get("fps"))[0])
+        frames = read_clip(clip, CLIPS.get(clip.name, {}).get("fps"))[0]
     except ClipError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    n_frames = len(frames)
+    boxes_file = args.score_boxes or clip_hand_boxes(clip.name)
+    hand = None
+    if boxes_file is not None:
+        try:
+            hand = load_hand_boxes(boxes_file, frames[0].shape[:2], n_frames, clip.name)
+        except HandBoxError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
     if n_frames != ref.frames:
         print(f"error: {clip}: {n_frames} readable frames, but its count reference "
               f"{ref.source} is for {ref.frames}", file=sys.stderr)
@@ -217,6 +274,10 @@ def main(argv: list[str] | None = None) -> int:
     with ThreadPoolExecutor(args.jobs) as pool:
         tuned = list(pool.map(fold_score, range(args.folds)))
     initial = _score_weights(init, clip, ref, windows)
+    in_window = [[k for k in (hand.frames if hand else {}) if a <= k <= b] for a, b in windows]
+    hand_tuned = [hand_box_scores(out / f"fold-{i}" / WEIGHTS_FILE, frames, hand, ks)
+                  for i, ks in enumerate(in_window) if ks]
+    hand_initial = [hand_box_scores(init, frames, hand, ks) for ks in in_window if ks]
     result = {
         "command": "rampguide eval site-folds " + " ".join(argv if argv is not None
                                                           else sys.argv[1:]),
@@ -236,6 +297,17 @@ def main(argv: list[str] | None = None) -> int:
     rows.append(_line("**all folds, fine-tuned (held out)**", result["fine_tuned"]))
     rows.append(_line(f"all folds, initial weights ({args.init.name})", result["initial"]))
     table = head + "\n" + "\n".join(rows) + "\n"
+    if hand_tuned:
+        tot = {"file": hand.source, "fine_tuned": hand_box_totals(hand_tuned),
+               "initial": hand_box_totals(hand_initial)}
+        result["hand_boxes"] = tot
+        (out / "folds.json").write_text(json.dumps(result, indent=1, default=str) + "\n")
+        table += (f"\nThe detector (score {SCORE_THRESHOLD:g}) against the hand boxes of the "
+                  f"frames each fold holds out ({_shown(hand.source)}; ground truth):\n\n"
+                  "| weights | frames | boxes | precision / recall, IoU 0.5 | IoU 0.3 |\n"
+                  "|---|---|---|---|---|\n"
+                  + _hand_line("all folds, fine-tuned (held out)", tot["fine_tuned"]) + "\n"
+                  + _hand_line(f"initial weights ({args.init.name})", tot["initial"]) + "\n")
     (out / "folds.md").write_text(table)
     print(table)
     print(f"wrote {out / 'folds.json'}, {out / 'folds.md'}")

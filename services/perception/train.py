@@ -91,6 +91,10 @@ DONT_CARE_IOU = 0.25
 LABEL_COLUMNS = ("frame", "id", "x1", "y1", "x2", "y2", "visibility", "in_image")
 # Width the detector sees a real clip at (services/perception/footage.py upscales to this).
 SITE_WIDTH_PX = 640
+# Ids of hand-boxed vehicles in the training table (Dataset.from_pseudo_labels): apart from the
+# pseudo-labels' track ids, and per frame (a hand id names a vehicle in its frame alone).
+HAND_ID_BASE = 10**9
+HAND_ID_STRIDE = 10**4
 
 
 # -- configuration --------------------------------------------------------------------------------
@@ -189,7 +193,9 @@ class Dataset:
                            width_px: int = SITE_WIDTH_PX, pair_every: int = 2,
                            max_gap_frames: int = 3,
                            unsure: Mapping[int, Sequence[Sequence[float]]] | None = None,
-                           allowed: Sequence[bool] | None = None) -> Dataset:
+                           allowed: Sequence[bool] | None = None,
+                           hand: Mapping[int, Any] | None = None,
+                           hand_repeat: int = 1) -> Dataset:
         """From a fixed camera's frames (frames[k] is frame k of the clip, as read) and
         pseudo-labels of them (services/perception/bootstrap.py: PseudoLabels.boxes, frame index
         -> rows of track id, x1, y1, x2, y2 in the frame's pixels).
@@ -208,28 +214,44 @@ class Dataset:
 
         Pairs: from the first labelled frame on, every pair_every frames, frame i with frame
         i + 1, i + 2, ..., i + max_gap_frames in turn (within the frames given). Only frames in
-        a pair are kept."""
-        if pair_every < 1 or max_gap_frames < 1:
-            raise ValueError("pair_every and max_gap_frames must be >= 1")
+        a pair are kept.
+
+        hand (services/perception/handboxes.py: frame -> FrameBoxes): frames boxed by hand. In
+        an allowed hand frame its boxes are the labels and its ignore areas the only 'don't
+        care' rows (the pseudo-labels and unsure boxes of that frame are dropped). Its ids name
+        vehicles in that frame alone, so it is in no pair with another frame: it is paired with
+        itself (the two crops of a pair are cut and augmented apart), hand_repeat times, which
+        weighs a hand frame against the many pseudo-labelled pairs."""
+        if pair_every < 1 or max_gap_frames < 1 or hand_repeat < 1:
+            raise ValueError("pair_every, max_gap_frames and hand_repeat must be >= 1")
         n = len(frames)
         table = pseudo_label_table(boxes, n)
-        labelled = sorted(k for k in boxes if 0 <= k < n and len(boxes[k]))
-        pairs_src: list[tuple[int, int]] = []
         ok = [True] * n if allowed is None else [bool(v) for v in allowed]
         if len(ok) != n:
             raise ValueError(f"allowed has {len(ok)} flags for {n} frames")
+        boxed = sorted(k for k in (hand or {}) if 0 <= k < n and ok[k])
+        unsure = dict(unsure or {})
+        for k in boxed:
+            fb = hand[k]
+            table[k] = np.column_stack([HAND_ID_BASE + HAND_ID_STRIDE * k + fb.ids,
+                                        fb.boxes, np.ones(len(fb.boxes))]).reshape(-1, 6)
+            unsure[k] = np.asarray(fb.ignore, dtype=np.float64).reshape(-1, 4)
+        own = set(boxed)
+        labelled = sorted(k for k in boxes if 0 <= k < n and len(boxes[k]))
+        pairs_src: list[tuple[int, int]] = []
         if labelled:
             for j, a in enumerate(range(labelled[0], n, pair_every)):
                 b = a + 1 + j % max_gap_frames
-                if b < n and ok[a] and ok[b]:
+                if b < n and ok[a] and ok[b] and a not in own and b not in own:
                     pairs_src.append((a, b))
+        pairs_src += [(k, k) for k in boxed for _ in range(hand_repeat)]
         used = sorted({k for pr in pairs_src for k in pr})
         where = {k: i for i, k in enumerate(used)}
         images, rows = [], []
         for k in used:
             img = upscale_frame(frames[k], width_px)
             images.append(img)
-            extra = np.asarray((unsure or {}).get(k, ()), dtype=np.float64).reshape(-1, 4)
+            extra = np.asarray(unsure.get(k, ()), dtype=np.float64).reshape(-1, 4)
             if len(extra):
                 for box in to_detector_px(extra, frames[k].shape[:2], img.shape[:2]):
                     rows.append([where[k], -1.0, *box, 0.0, 1.0])
