@@ -184,6 +184,24 @@ def test_site_command_writes_loadable_weights_and_a_report(tmp_path, capsys):
     assert "hand boxes" in text and "1 frames trained on, 1 held out" in text
 
 
+@needs_clip
+def test_site_command_uses_the_clips_own_hand_boxes_within_the_frames_read(tmp_path):
+    out = tmp_path / "site"
+    # 120 frames: the default held-out part is 84-119; of the committed hand frames 15, 45 and
+    # 75 are trained on, 105 is scored, the rest lie past the frames read
+    assert finetune.main(["--clip", str(CLIP), "--out", str(out), "--steps", "1",
+                          "--max-frames", "120"]) == 0
+    report = json.loads((out / "site.json").read_text())
+    assert report["hand_boxes"]["file"].endswith("highway_cctv_320x240_25fps.boxes.toml")
+    assert report["hand_boxes"]["trained_on"] == [15, 45, 75]
+    assert report["hand_boxes"]["held_out"] == [105]
+    assert report["after"]["hand_boxes"]["frames"] == [105]
+    assert finetune.main(["--clip", str(CLIP), "--out", str(out), "--steps", "1",
+                          "--max-frames", "120", "--no-boxes"]) == 0
+    report = json.loads((out / "site.json").read_text())
+    assert report["hand_boxes"] is None and "hand_boxes" not in report["after"]
+
+
 def test_a_missing_clip_or_weights_is_exit_code_2_naming_the_file(tmp_path, capsys):
     missing = tmp_path / "no_such_clip.avi"
     assert finetune.main(["--clip", str(missing), "--out", str(tmp_path / "o")]) == 2

@@ -97,6 +97,16 @@ def test_reuse_keeps_only_weights_that_held_out_the_same_frames(tmp_path):
     assert sitefolds.reusable(fold, (249, 498), 50) is None
     assert "not [249, 498] with 20" in sitefolds.reusable(fold, (249, 498), 20)
     assert "held out [249, 498]" in sitefolds.reusable(fold, (250, 499), 50)
+    # hand-boxed frames: weights trained without them are not those of a recipe with them, and
+    # the other way round
+    assert "hand-boxed frames none, not [15, 45]" in sitefolds.reusable(
+        fold, (249, 498), 50, [15, 45])
+    (fold / "site.json").write_text(json.dumps({"heldout_frames": [249, 498],
+                                                "buffer_frames": 50,
+                                                "hand_boxes": {"trained_on": [15, 45]}}))
+    assert sitefolds.reusable(fold, (249, 498), 50, [15, 45]) is None
+    assert "[15, 45], not none" in sitefolds.reusable(fold, (249, 498), 50)
+    assert "[15, 45], not [15]" in sitefolds.reusable(fold, (249, 498), 50, [15])
     (fold / "site.json").write_text("{")
     assert "unreadable" in sitefolds.reusable(fold, (249, 498), 50)
 
@@ -130,4 +140,8 @@ def test_site_folds_names_a_bad_hand_box_file_before_any_fold_starts(tmp_path, c
                            "--out", str(out)]) == 2
     assert f"{bad}: frame 10: box [300.0, 100.0, 330.0, 120.0] lies outside the 320x240" \
         in capsys.readouterr().err
+    assert not out.exists()
+    # the same file passed on to train site, for training
+    assert sitefolds.main(["--clip", str(clip), "--boxes", str(bad), "--out", str(out)]) == 2
+    assert f"{bad}: frame 10" in capsys.readouterr().err
     assert not out.exists()

@@ -21,6 +21,7 @@ areas ('don't care' in training and in scoring). Ids name vehicles within one fr
 
 from __future__ import annotations
 
+import math
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -29,7 +30,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["FrameBoxes", "HandBoxError", "HandBoxes", "load_hand_boxes"]
+__all__ = ["MAX_ID", "FrameBoxes", "HandBoxError", "HandBoxes", "load_hand_boxes"]
+
+MAX_ID = 9999  # box ids are 0..MAX_ID (they name vehicles within one frame)
 
 
 class HandBoxError(ValueError):
@@ -84,8 +87,8 @@ class HandBoxes:
             if not len(rows) and not len(ign):
                 raise HandBoxError(f"{where}: no boxes and no ignore areas")
             ids = rows[:, 0]
-            if np.any(ids != np.round(ids)):
-                raise HandBoxError(f"{where}: box ids must be whole numbers")
+            if np.any(ids != np.round(ids)) or np.any(ids < 0) or np.any(ids > MAX_ID):
+                raise HandBoxError(f"{where}: box ids must be whole numbers from 0 to {MAX_ID}")
             if len(set(ids.tolist())) != len(ids):
                 raise HandBoxError(f"{where}: box ids repeat")
             for what, arr in (("box", rows[:, 1:5]), ("ignore area", ign)):
@@ -109,9 +112,13 @@ def _rows(value: Any, width: int, where: str) -> np.ndarray:
         if not (isinstance(r, list) and len(r) == width
                 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in r)):
             raise HandBoxError(f"{where}[{i}]: expected {width} numbers, not {r!r}")
-        if not all(np.isfinite(r)):
-            raise HandBoxError(f"{where}[{i}]: not finite: {r!r}")
-        out.append([float(v) for v in r])
+        try:
+            row = [float(v) for v in r]
+        except OverflowError:  # TOML integers have no size limit
+            row = [math.inf]
+        if not all(math.isfinite(v) and abs(v) < 1e9 for v in row):
+            raise HandBoxError(f"{where}[{i}]: not a finite pixel number: {r!r}")
+        out.append(row)
     return np.asarray(out, dtype=np.float64).reshape(-1, width)
 
 

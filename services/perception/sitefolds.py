@@ -18,8 +18,9 @@ but not as a vehicle carried from line to line.
 Where the clip has hand boxes (--score-boxes, by default services/perception/reference/
 <clip stem>.boxes.toml), each fold's detector is also scored against those of the frames it
 held out: precision and recall against ground truth, summed over the folds. Training uses the
-hand boxes only when `--boxes FILE` is passed on to train site; its held-out part and buffer
-leave out the hand frames there, as they do the rest.
+clip's own hand boxes too, as train site does by default (`--no-boxes`, passed on, for
+pseudo-labels alone; `--boxes FILE` for other ones); each fold's held-out part and buffer leave
+out the hand frames there, as they do the rest.
 
 The initial weights (--init, by default the committed rendered-only ones) are scored on the same
 parts for comparison. Written to --out: fold-K/ (each fold's weights and site.json), folds.json
@@ -68,9 +69,11 @@ def add_scores(scores: list[dict[str, Any]]) -> dict[str, Any]:
     return {"totals": totals, "through": through, "vehicles": vehicles}
 
 
-def reusable(folder: Path, window: tuple[int, int], buffer_frames: int) -> str | None:
+def reusable(folder: Path, window: tuple[int, int], buffer_frames: int,
+             hand_trained_on: list[int] | None = None) -> str | None:
     """None when folder holds weights fine-tuned with exactly this held-out window and buffer
-    (its site.json says so); else why not."""
+    and, hand_trained_on, the same hand-boxed frames in training (None: none; its site.json
+    says so); else why not."""
     report = folder / "site.json"
     if not (folder / WEIGHTS_FILE).is_file() or not report.is_file():
         return f"no weights and report in {folder}"
@@ -82,6 +85,12 @@ def reusable(folder: Path, window: tuple[int, int], buffer_frames: int) -> str |
     if held != list(window) or buf != buffer_frames:
         return (f"its weights held out {held} with a buffer of {buf}, not {list(window)} with "
                 f"{buffer_frames}")
+    hb = done.get("hand_boxes")
+    had = list(hb.get("trained_on", [])) if isinstance(hb, dict) else []
+    want = list(hand_trained_on or [])
+    if had != want:
+        return (f"its weights trained on hand-boxed frames {had or 'none'}, not "
+                f"{want or 'none'}")
     return None
 
 
@@ -166,8 +175,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="hand boxes (services/perception/handboxes.py) the folds' detectors "
                          "are scored against in the frames they hold out (default: the clip's "
                          "<stem>.boxes.toml in services/perception/reference/, if there is "
-                         "one); training uses hand boxes only with `--boxes FILE`, passed on "
-                         "to train site")
+                         "one); training uses the clip's own by default too, as train site "
+                         "does (pass on --no-boxes for pseudo-labels alone)")
     ap.add_argument("--reuse", action="store_true",
                     help="keep the folds' weights already in --out whose site.json holds out "
                          "the same frames with the same buffer, and only score them (after a "
@@ -184,10 +193,11 @@ def main(argv: list[str] | None = None) -> int:
         clip_hand_boxes,
         hand_box_scores,
         read_clip,
+        training_segments,
     )
 
     try:
-        build_parser().parse_args(["--clip", str(clip), *extra])
+        passed = build_parser().parse_args(["--clip", str(clip), *extra])
     except SystemExit:
         print(f"error: {' '.join(extra)}: not options of `rampguide train site`",
               file=sys.stderr)
@@ -216,14 +226,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     n_frames = len(frames)
+    # the hand boxes scored against, and those the folds train on (train site's default: the
+    # clip's own), both checked before any fold starts
     boxes_file = args.score_boxes or clip_hand_boxes(clip.name)
-    hand = None
-    if boxes_file is not None:
-        try:
+    train_file = None if passed.no_boxes else (passed.boxes or clip_hand_boxes(clip.name))
+    hand = train_hand = None
+    try:
+        if boxes_file is not None:
             hand = load_hand_boxes(boxes_file, frames[0].shape[:2], n_frames, clip.name)
-        except HandBoxError as err:
-            print(f"error: {err}", file=sys.stderr)
-            return 2
+        if train_file is not None:
+            train_hand = load_hand_boxes(train_file, frames[0].shape[:2], n_frames, clip.name)
+    except HandBoxError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     if n_frames != ref.frames:
         print(f"error: {clip}: {n_frames} readable frames, but its count reference "
               f"{ref.source} is for {ref.frames}", file=sys.stderr)
@@ -242,7 +257,11 @@ def main(argv: list[str] | None = None) -> int:
         a, b = windows[i]
         folder = out / f"fold-{i}"
         if args.reuse:
-            why = reusable(folder, (a, b), args.buffer_frames)
+            trained_on = None if train_hand is None else sorted(
+                k for k in train_hand.frames
+                if any(s <= k < e for s, e in training_segments(n_frames, (a, b),
+                                                                 args.buffer_frames)))
+            why = reusable(folder, (a, b), args.buffer_frames, trained_on)
             if why is None:
                 return 0
             print(f"fold {i}: {why}; fine-tuning it again", flush=True)

@@ -43,6 +43,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812 - the usual alias
 
+from services.perception.handboxes import MAX_ID as HAND_MAX_ID
 from services.perception.model import (
     SCORE_THRESHOLD,
     SIZE_MULTIPLE_PX,
@@ -94,7 +95,7 @@ SITE_WIDTH_PX = 640
 # Ids of hand-boxed vehicles in the training table (Dataset.from_pseudo_labels): apart from the
 # pseudo-labels' track ids, and per frame (a hand id names a vehicle in its frame alone).
 HAND_ID_BASE = 10**9
-HAND_ID_STRIDE = 10**4
+HAND_ID_STRIDE = HAND_MAX_ID + 1
 
 
 # -- configuration --------------------------------------------------------------------------------
@@ -220,8 +221,9 @@ class Dataset:
         an allowed hand frame its boxes are the labels and its ignore areas the only 'don't
         care' rows (the pseudo-labels and unsure boxes of that frame are dropped). Its ids name
         vehicles in that frame alone, so it is in no pair with another frame: it is paired with
-        itself (the two crops of a pair are cut and augmented apart), hand_repeat times, which
-        weighs a hand frame against the many pseudo-labelled pairs."""
+        itself, hand_repeat times, which weighs a hand frame against the many pseudo-labelled
+        pairs. make_batch cuts and augments a pair's two images alike (only the sensor noise
+        differs), so such a pair teaches detection and next to nothing of identity."""
         if pair_every < 1 or max_gap_frames < 1 or hand_repeat < 1:
             raise ValueError("pair_every, max_gap_frames and hand_repeat must be >= 1")
         n = len(frames)
