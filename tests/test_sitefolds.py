@@ -71,12 +71,7 @@ def test_site_folds_command_errors_name_the_problem(tmp_path, capsys):
 
 
 def test_train_site_rejects_a_heldout_part_outside_the_clip(tmp_path, capsys):
-    from pathlib import Path
-
-    clip = Path(__file__).resolve().parents[2] / "shared" / "data" / "video" / \
-        "highway_cctv_320x240_25fps.avi"
-    if not clip.is_file():
-        pytest.skip("the shared CCTV clip is absent")
+    clip = _cctv_clip()
     code = finetune.main(["--clip", str(clip), "--max-frames", "120", "--heldout", "100:500",
                           "--out", str(tmp_path)])
     assert code == 2
@@ -112,12 +107,7 @@ def test_reuse_keeps_only_weights_that_held_out_the_same_frames(tmp_path):
 
 
 def test_site_folds_checks_the_options_it_passes_on_before_any_fold_starts(tmp_path, capsys):
-    from pathlib import Path
-
-    clip = Path(__file__).resolve().parents[2] / "shared" / "data" / "video" / \
-        "highway_cctv_320x240_25fps.avi"
-    if not clip.is_file():
-        pytest.skip("the shared CCTV clip is absent")
+    clip = _cctv_clip()
     out = tmp_path / "folds"
     assert sitefolds.main(["--clip", str(clip), "--out", str(out), "--no-such-option"]) == 2
     assert "not options of `rampguide train site`" in capsys.readouterr().err
@@ -127,12 +117,7 @@ def test_site_folds_checks_the_options_it_passes_on_before_any_fold_starts(tmp_p
 
 
 def test_site_folds_names_a_bad_hand_box_file_before_any_fold_starts(tmp_path, capsys):
-    from pathlib import Path
-
-    clip = Path(__file__).resolve().parents[2] / "shared" / "data" / "video" / \
-        "highway_cctv_320x240_25fps.avi"
-    if not clip.is_file():
-        pytest.skip("the shared CCTV clip is absent")
+    clip = _cctv_clip()
     bad = tmp_path / "boxes.toml"
     bad.write_text('[[frame]]\nindex = 10\nboxes = [[1, 300, 100, 330, 120]]\n')
     out = tmp_path / "folds"
@@ -145,3 +130,14 @@ def test_site_folds_names_a_bad_hand_box_file_before_any_fold_starts(tmp_path, c
     assert sitefolds.main(["--clip", str(clip), "--boxes", str(bad), "--out", str(out)]) == 2
     assert f"{bad}: frame 10" in capsys.readouterr().err
     assert not out.exists()
+
+
+def _cctv_clip():
+    """The shared CCTV clip, or the test is skipped."""
+    from pathlib import Path
+
+    clip = Path(__file__).resolve().parents[2] / "shared" / "data" / "video" / \
+        "highway_cctv_320x240_25fps.avi"
+    if not clip.is_file():
+        pytest.skip("the shared CCTV clip is absent")
+    return clip
