@@ -186,16 +186,21 @@ def test_site_command_writes_loadable_weights_and_a_report(tmp_path, capsys):
 
 @needs_clip
 def test_site_command_uses_the_clips_own_hand_boxes_within_the_frames_read(tmp_path):
+    from services.perception.handboxes import load_hand_boxes
+
     out = tmp_path / "site"
-    # 120 frames: the default held-out part is 84-119; of the committed hand frames 15, 45 and
-    # 75 are trained on, 105 is scored, the rest lie past the frames read
+    # 120 frames: the default held-out part is 84-119; the committed hand frames before it are
+    # trained on, those in it scored, the rest lie past the frames read
+    own = sorted(load_hand_boxes(finetune.clip_hand_boxes(CLIP.name)).frames)
+    trained, scored = [k for k in own if k < 84], [k for k in own if 84 <= k < 120]
+    assert trained and scored
     assert finetune.main(["--clip", str(CLIP), "--out", str(out), "--steps", "1",
                           "--max-frames", "120"]) == 0
     report = json.loads((out / "site.json").read_text())
     assert report["hand_boxes"]["file"].endswith("highway_cctv_320x240_25fps.boxes.toml")
-    assert report["hand_boxes"]["trained_on"] == [15, 45, 75]
-    assert report["hand_boxes"]["held_out"] == [105]
-    assert report["after"]["hand_boxes"]["frames"] == [105]
+    assert report["hand_boxes"]["trained_on"] == trained
+    assert report["hand_boxes"]["held_out"] == scored
+    assert report["after"]["hand_boxes"]["frames"] == scored
     assert finetune.main(["--clip", str(CLIP), "--out", str(out), "--steps", "1",
                           "--max-frames", "120", "--no-boxes"]) == 0
     report = json.loads((out / "site.json").read_text())
