@@ -238,3 +238,15 @@ def test_bad_labeller_options_are_exit_code_2_before_any_clip_is_read(tmp_path, 
         assert finetune.main(["--clip", str(clip), *opt]) == 2
         err = capsys.readouterr().err
         assert msg in err and str(clip) not in err
+
+
+def test_the_help_of_train_site_and_site_folds_prints(capsys):
+    from services.perception import sitefolds
+
+    # a bare % in a help string once made --help itself raise
+    for main in (finetune.main, sitefolds.main):
+        with pytest.raises(SystemExit) as done:
+            main(["--help"])
+        assert done.value.code == 0
+    out = capsys.readouterr().out
+    assert "30 %" in out and "--no-boxes" in out and "--score-boxes" in out

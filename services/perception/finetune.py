@@ -327,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "repeatable (default: known clips' own, else none)")
     ap.add_argument("--heldout", type=_window_arg, default=None, metavar="FIRST:LAST",
                     help="frames held out of training and scored (default: the last "
-                         f"{1 - TRAIN_SHARE:.0%} of the clip)")
+                         f"{round((1 - TRAIN_SHARE) * 100)} %% of the clip)")
     ap.add_argument("--buffer-frames", type=int, default=0,
                     help="frames on either side of the held-out part also left out of "
                          "training (default 0)")
