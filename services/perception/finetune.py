@@ -215,9 +215,7 @@ def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
         "frames": n,
         "detector": {
             "score_threshold": SCORE_THRESHOLD,
-            **{f"iou_{iou:g}": _pr(counts[(iou, SCORE_THRESHOLD)]) for iou in IOUS},
-            "by_score_threshold_iou_0.5": {f"{thr:g}": _pr(counts[(0.5, thr)])
-                                           for thr in SWEEP_THRESHOLDS},
+            **_scores(counts),
             "cpu_ms_per_frame_median": float(np.median(cpu) * 1e3) if cpu else 0.0,
         },
         "tracker": {
@@ -247,9 +245,7 @@ def hand_box_scores(weights: Path, frames: Sequence[np.ndarray], hand: HandBoxes
         _count(counts, d, gt, np.arange(len(gt)) < len(fb.boxes))
     return {"frames": list(indices), "boxes": int(sum(len(hand.frames[k].boxes)
                                                      for k in indices)),
-            **{f"iou_{iou:g}": _pr(counts[(iou, SCORE_THRESHOLD)]) for iou in IOUS},
-            "by_score_threshold_iou_0.5": {f"{thr:g}": _pr(counts[(0.5, thr)])
-                                           for thr in SWEEP_THRESHOLDS}}
+            **_scores(counts)}
 
 
 def _count(counts: dict[tuple[float, float], list[int]], d: Any, gt: np.ndarray,
@@ -264,8 +260,16 @@ def _count(counts: dict[tuple[float, float], list[int]], d: Any, gt: np.ndarray,
         c[2] += int(required.sum()) - int(hits.sum())
 
 
-def _pr(c: Sequence[int]) -> dict[str, Any]:
-    tp, fp, fn = c
+def _scores(counts: dict[tuple[float, float], list[int]]) -> dict[str, Any]:
+    """Precision and recall per IoU at SCORE_THRESHOLD, and per score threshold at IoU 0.5."""
+    return {**{f"iou_{iou:g}": precision_recall(*counts[(iou, SCORE_THRESHOLD)])
+               for iou in IOUS},
+            "by_score_threshold_iou_0.5": {f"{thr:g}": precision_recall(*counts[(0.5, thr)])
+                                           for thr in SWEEP_THRESHOLDS}}
+
+
+def precision_recall(tp: int, fp: int, fn: int) -> dict[str, Any]:
+    """Hits, false alarms and misses as precision and recall (0 where nothing was counted)."""
     return {"precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1),
             "true_positives": tp, "false_positives": fp, "false_negatives": fn}
 

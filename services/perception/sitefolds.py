@@ -114,16 +114,16 @@ def _score_weights(weights: Path, clip: Path, ref: xing.Reference,
 def hand_box_totals(parts: list[dict[str, Any]]) -> dict[str, Any] | None:
     """Detector scores against hand boxes (finetune.hand_box_scores), summed over the folds'
     held-out frames; None when there are none."""
+    from services.perception.finetune import precision_recall
+
     parts = [p for p in parts if p and p["frames"]]
     if not parts:
         return None
     out: dict[str, Any] = {"frames": sum(len(p["frames"]) for p in parts),
                            "boxes": sum(p["boxes"] for p in parts)}
     for key in ("iou_0.5", "iou_0.3"):
-        tp, fp, fn = (sum(p[key][k] for p in parts)
-                      for k in ("true_positives", "false_positives", "false_negatives"))
-        out[key] = {"precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1),
-                    "true_positives": tp, "false_positives": fp, "false_negatives": fn}
+        out[key] = precision_recall(*(sum(p[key][k] for p in parts) for k in
+                                      ("true_positives", "false_positives", "false_negatives")))
     return out
 
 
@@ -235,7 +235,8 @@ def main(argv: list[str] | None = None) -> int:
         if boxes_file is not None:
             hand = load_hand_boxes(boxes_file, frames[0].shape[:2], n_frames, clip.name)
         if train_file is not None:
-            train_hand = load_hand_boxes(train_file, frames[0].shape[:2], n_frames, clip.name)
+            train_hand = hand if train_file == boxes_file else load_hand_boxes(
+                train_file, frames[0].shape[:2], n_frames, clip.name)
     except HandBoxError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -307,6 +308,9 @@ def main(argv: list[str] | None = None) -> int:
         "fine_tuned": add_scores(tuned), "initial": add_scores(initial),
         "seconds": round(time.perf_counter() - t0, 1),
     }
+    if hand_tuned:
+        result["hand_boxes"] = {"file": hand.source, "fine_tuned": hand_box_totals(hand_tuned),
+                                "initial": hand_box_totals(hand_initial)}
     (out / "folds.json").write_text(json.dumps(result, indent=1, default=str) + "\n")
     head = ("| weights | vehicles through both lines | one track | split | missed | "
             "line crossings found | doubled | false | tracks on two vehicles |\n"
@@ -317,10 +321,7 @@ def main(argv: list[str] | None = None) -> int:
     rows.append(_line(f"all folds, initial weights ({args.init.name})", result["initial"]))
     table = head + "\n" + "\n".join(rows) + "\n"
     if hand_tuned:
-        tot = {"file": hand.source, "fine_tuned": hand_box_totals(hand_tuned),
-               "initial": hand_box_totals(hand_initial)}
-        result["hand_boxes"] = tot
-        (out / "folds.json").write_text(json.dumps(result, indent=1, default=str) + "\n")
+        tot = result["hand_boxes"]
         table += (f"\nThe detector (score {SCORE_THRESHOLD:g}) against the hand boxes of the "
                   f"frames each fold holds out ({_shown(hand.source)}; ground truth):\n\n"
                   "| weights | frames | boxes | precision / recall, IoU 0.5 | IoU 0.3 |\n"
