@@ -16,6 +16,7 @@ from sim.network import RAMP_VCLASS, ROUTE_MAIN, ROUTE_RAMP
 
 VTYPE_MAIN = "mainline"
 VTYPE_RAMP = "ramp"
+VTYPE_HEAVY = "heavy"
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -26,6 +27,7 @@ class Trip:
     lane: int
     equipped: bool
     speed_factor: float = 1.0
+    heavy: bool = False     # a heavy goods vehicle (mainline only; sim.heavy.*)
 
 
 def exponential_departures(rng: np.random.Generator, vph: float, t_end_s: float) -> list[float]:
@@ -48,17 +50,23 @@ def make_trips(params: dict[str, Any], mainline_lanes: int, seed: int) -> list[T
     """The vehicles of one seed; the same for both arms. Mainline and ramp vehicles draw from
     separate random streams, so the mainline of a seed is the same whatever the ramp demand
     (and a mainline-only run is its exact reference). Each vehicle's desired-speed factor is
-    drawn here rather than by SUMO, whose draws would depend on the insertion order."""
+    drawn here rather than by SUMO, whose draws would depend on the insertion order. Which
+    mainline vehicles are lorries (sim.heavy.share) comes from a stream of its own, so a
+    share of 0 leaves every other draw as it was."""
     t_end = params["sim.warmup_s"] + params["sim.window_s"] + params["sim.drain_max_s"]
     dev = params["sim.vtype.speed_dev"]
     main_rng = np.random.default_rng([seed, 1])
     ramp_rng = np.random.default_rng([seed, 2])
+    heavy_rng = np.random.default_rng([seed, 3])
+    share = params["sim.heavy.share"]
     trips: list[Trip] = []
     for lane in range(mainline_lanes):
         times = exponential_departures(main_rng, params["sim.mainline_vph"], t_end)
         factors = _speed_factors(main_rng, len(times), dev)
+        heavy = heavy_rng.random(len(times)) < share
         for k, t in enumerate(times):
-            trips.append(Trip(f"m{lane}.{k}", t, False, lane, False, float(factors[k])))
+            trips.append(Trip(f"m{lane}.{k}", t, False, lane, False, float(factors[k]),
+                              bool(heavy[k])))
     ramp_times = exponential_departures(ramp_rng, params["sim.ramp_vph"], t_end)
     factors = _speed_factors(ramp_rng, len(ramp_times), dev)
     equip = ramp_rng.random(len(ramp_times)) < params["sim.penetration"]
@@ -68,13 +76,15 @@ def make_trips(params: dict[str, Any], mainline_lanes: int, seed: int) -> list[T
     return trips
 
 
-def _vtype(vid: str, params: dict[str, Any], extra: str) -> str:
+def _vtype(vid: str, params: dict[str, Any], extra: str, heavy: bool = False) -> str:
     p = params
-    return (f'  <vType id="{vid}" carFollowModel="IDM" accel="{p["sim.vtype.accel_mps2"]}" '
+    accel = p["sim.heavy.accel_mps2"] if heavy else p["sim.vtype.accel_mps2"]
+    length = p["sim.heavy.length_m"] if heavy else p["sim.vtype.length_m"]
+    return (f'  <vType id="{vid}" carFollowModel="IDM" accel="{accel}" '
             f'decel="{p["sim.vtype.decel_mps2"]}" '
             f'emergencyDecel="{p["sim.vtype.emergency_decel_mps2"]}" '
             f'tau="{p["sim.vtype.tau_s"]}" minGap="{p["sim.vtype.min_gap_m"]}" '
-            f'length="{p["sim.vtype.length_m"]}" sigma="{p["sim.vtype.sigma"]}" '
+            f'length="{length}" sigma="{p["sim.vtype.sigma"]}" '
             f'speedDev="{p["sim.vtype.speed_dev"]}" delta="4" '
             f'emissionClass="{p["sim.emission_class"]}"{extra}/>\n')
 
@@ -89,7 +99,13 @@ def vtypes_xml(params: dict[str, Any]) -> str:
         main_extra = (' lcCooperative="0" lcCooperativeSpeed="0" '
                       'lcCooperativeHelpTime="-1"')
     ramp_extra = f' lcAssertive="{params["sim.ramp.lc_assertive"]}" vClass="{RAMP_VCLASS}"'
-    return _vtype(VTYPE_MAIN, params, main_extra) + _vtype(VTYPE_RAMP, params, ramp_extra)
+    xml = _vtype(VTYPE_MAIN, params, main_extra) + _vtype(VTYPE_RAMP, params, ramp_extra)
+    if params["sim.heavy.share"] > 0:
+        # A mainline driver in a lorry: the same manners, a lorry's length, top speed and
+        # pick-up (its fuel is still the passenger car's emission class: sim.emission_class).
+        heavy_extra = f' vClass="truck" maxSpeed="{params["sim.heavy.max_speed_mps"]}"{main_extra}'
+        xml += _vtype(VTYPE_HEAVY, params, heavy_extra, heavy=True)
+    return xml
 
 
 def write_routes(trips: list[Trip], params: dict[str, Any], out_file: Path) -> Path:
@@ -102,7 +118,8 @@ def write_routes(trips: list[Trip], params: dict[str, Any], out_file: Path) -> P
                          f'depart="{tr.depart_s:.2f}" departLane="0" departSpeed="max" '
                          f'speedFactor="{tr.speed_factor:.4f}"/>\n')
         else:
-            lines.append(f'  <vehicle id="{tr.vehicle_id}" type="{VTYPE_MAIN}" route="main" '
+            vtype = VTYPE_HEAVY if tr.heavy else VTYPE_MAIN
+            lines.append(f'  <vehicle id="{tr.vehicle_id}" type="{vtype}" route="main" '
                          f'depart="{tr.depart_s:.2f}" departLane="{tr.lane}" '
                          f'departSpeed="desired" speedFactor="{tr.speed_factor:.4f}"/>\n')
     lines.append("</routes>\n")

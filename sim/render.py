@@ -118,6 +118,24 @@ PALETTE: tuple[tuple[tuple[float, float, float], float], ...] = (
     ((25.0, 25.0, 90.0), 0.02),     # dark red
 )
 
+# Lorries (a cab ahead of a box body on a dark chassis): box colours and how common they are, and
+# the ranges of their shape. A SUMO vehicle at least HEAVY_MIN_LENGTH_M long is drawn as one.
+CARGO_PALETTE: tuple[tuple[tuple[float, float, float], float], ...] = (
+    ((236.0, 238.0, 236.0), 0.40),  # white
+    ((190.0, 222.0, 232.0), 0.15),  # cream
+    ((150.0, 150.0, 152.0), 0.15),  # grey
+    ((140.0, 70.0, 30.0), 0.10),    # blue
+    ((40.0, 40.0, 170.0), 0.08),    # red
+    ((50.0, 90.0, 45.0), 0.07),     # green
+    ((35.0, 35.0, 38.0), 0.05),     # black
+)
+HEAVY_MIN_LENGTH_M = 7.0
+HEAVY_WIDTH_M = (2.45, 2.55)
+HEAVY_BOX_TOP_M = (3.3, 4.0)
+HEAVY_CAB_LENGTH_M = (2.1, 2.5)
+HEAVY_CAB_TOP_M = (2.8, 3.3)
+HEAVY_CHASSIS_TOP_M = 1.05
+
 # Vehicle kinds: (name, share, length, width, height, body top, cabin start and end as shares of
 # the length from the rear, windscreen and rear window inset at the roof, m).
 KINDS: tuple[tuple[str, float, tuple[float, float], tuple[float, float], tuple[float, float],
@@ -238,11 +256,30 @@ class Look:
     windscreen_m: float      # how far the roof edge sits behind the cabin's front, m
     rear_window_m: float
     colour_bgr: tuple[float, float, float]
+    # A lorry: the body is its box (chassis top to height_m, behind the cab), the cabin its cab
+    # (cab_length_m long at the front, up to cab_top_m, in colour_bgr), the box in box_colour_bgr.
+    heavy: bool = False
+    cab_length_m: float = 0.0
+    cab_top_m: float = 0.0
+    box_colour_bgr: tuple[float, float, float] | None = None
+
+    @property
+    def shadow_top_m(self) -> float:
+        """The height whose shadow the renderer casts (a car's body, a lorry's box)."""
+        return self.height_m if self.heavy else self.body_top_m
 
     def solids(self) -> np.ndarray:
         """(3, 8, 3) vertices of underbody, body and cabin: bottom face 0-3 (rear-right,
         front-right, front-left, rear-left), top face 4-7 in the same order."""
         half_l, half_w = self.length_m / 2, self.width_m / 2
+        if self.heavy:
+            cab0 = half_l - self.cab_length_m
+            chassis = _hexahedron(-half_l + 0.3, half_l - 0.3, half_w - 0.1, 0.0,
+                                  HEAVY_CHASSIS_TOP_M, 0.0, 0.0, 0.0)
+            box = _hexahedron(-half_l, cab0 - 0.3, half_w, HEAVY_CHASSIS_TOP_M - 0.05,
+                              self.height_m, 0.0, 0.0, 0.02)
+            cab = _hexahedron(cab0, half_l, half_w - 0.05, 0.45, self.cab_top_m, 0.0, 0.25, 0.08)
+            return np.stack([chassis, box, cab])
         clearance = 0.30
         under = _hexahedron(-half_l + 0.55, half_l - 0.55, half_w - 0.06, 0.0, clearance + 0.05,
                             0.0, 0.0, 0.0)
@@ -254,8 +291,22 @@ class Look:
 
     def lights(self) -> np.ndarray:
         """(5, 4, 3) quads: two tail lights and the rear plate on the rear face, two head
-        lights on the front face (just outside the faces, so they are drawn over them)."""
+        lights on the front face (just outside the faces, so they are drawn over them). A
+        lorry's tail lights and plate sit low on its box's rear, its head lights low on the
+        cab's front."""
         half_l, half_w = self.length_m / 2 + 0.01, self.width_m / 2
+        if self.heavy:
+            z0 = HEAVY_CHASSIS_TOP_M
+            quads = [[[-half_l, s * (half_w - 0.08), z0 + 0.05],
+                      [-half_l, s * (half_w - 0.45), z0 + 0.05],
+                      [-half_l, s * (half_w - 0.45), z0 + 0.25],
+                      [-half_l, s * (half_w - 0.08), z0 + 0.25]] for s in (-1.0, 1.0)]
+            quads.append([[-half_l, -0.26, z0 + 0.08], [-half_l, 0.26, z0 + 0.08],
+                          [-half_l, 0.26, z0 + 0.21], [-half_l, -0.26, z0 + 0.21]])
+            quads += [[[half_l, s * (half_w - 0.12), 0.70], [half_l, s * (half_w - 0.50), 0.70],
+                       [half_l, s * (half_w - 0.50), 0.86], [half_l, s * (half_w - 0.12), 0.86]]
+                      for s in (-1.0, 1.0)]
+            return np.asarray(quads, dtype=float)
         top = self.body_top_m
         quads = []
         for side in (-1.0, 1.0):
@@ -291,6 +342,8 @@ def look_for(vehicle_id: str, seed: int, max_length_m: float = 5.0) -> Look:
     """The look of one vehicle, the same every frame: drawn from an RNG seeded by the seed and
     a stable hash of the id. The body fits inside SUMO's length (so cars never overlap)."""
     rng = np.random.default_rng([seed, zlib.crc32(vehicle_id.encode())])
+    if max_length_m >= HEAVY_MIN_LENGTH_M:
+        return _lorry_look(rng, max_length_m)
     shares = np.array([k[1] for k in KINDS])
     kind = KINDS[int(rng.choice(len(KINDS), p=shares / shares.sum()))]
     name, _, length_r, width_r, height_r, body_share, cabin_r, wind_m, rear_m = kind
@@ -307,6 +360,24 @@ def look_for(vehicle_id: str, seed: int, max_length_m: float = 5.0) -> Look:
     colour = tuple(float(c) for c in np.clip(tint, 8, 250))
     return Look(name, length, width, height, body_top, cab0, cab1, wind_m, rear_m,
                 colour)  # type: ignore[arg-type]
+
+
+def _lorry_look(rng: np.random.Generator, sumo_length_m: float) -> Look:
+    length = sumo_length_m - float(rng.uniform(0.0, 0.3))
+    cab_colours = np.array([c for c, _ in PALETTE])
+    cab_w = np.array([w for _, w in PALETTE])
+    box_colours = np.array([c for c, _ in CARGO_PALETTE])
+    box_w = np.array([w for _, w in CARGO_PALETTE])
+    cab = cab_colours[int(rng.choice(len(PALETTE), p=cab_w / cab_w.sum()))]
+    box = box_colours[int(rng.choice(len(CARGO_PALETTE), p=box_w / box_w.sum()))]
+    cab = np.clip(cab * float(rng.uniform(0.9, 1.06)) + rng.normal(0.0, 4.0, 3), 8, 250)
+    box = np.clip(box * float(rng.uniform(0.9, 1.04)) + rng.normal(0.0, 4.0, 3), 8, 250)
+    return Look("lorry", length, float(rng.uniform(*HEAVY_WIDTH_M)),
+                float(rng.uniform(*HEAVY_BOX_TOP_M)), 1.25, 0.0, 0.0, 0.25, 0.0,
+                tuple(float(c) for c in cab),  # type: ignore[arg-type]
+                heavy=True, cab_length_m=float(rng.uniform(*HEAVY_CAB_LENGTH_M)),
+                cab_top_m=float(rng.uniform(*HEAVY_CAB_TOP_M)),
+                box_colour_bgr=tuple(float(c) for c in box))  # type: ignore[arg-type]
 
 
 # -- the road -------------------------------------------------------------------------------------
@@ -897,6 +968,8 @@ class Renderer:
             colours = np.empty((3, 5, 3))
             colours[0] = UNDERBODY
             colours[1:] = lk.colour_bgr
+            if lk.box_colour_bgr is not None:
+                colours[1] = lk.box_colour_bgr
             got = (lk, verts, normals.reshape(-1, 3), colours.reshape(-1, 3))
             self._models[v.vehicle_id] = got
         return got
@@ -1020,6 +1093,12 @@ class Renderer:
         sides = win[:, :2]
         low = sides[:, :, [0, 1]] + (sides[:, :, [3, 2]] - sides[:, :, [0, 1]]) * 0.10
         shrunk[:, :2, [0, 1]] = low + (cen[:, :2] - low) * 0.12
+        for j in np.flatnonzero([models[i][0].heavy for i in idx]):
+            # A lorry cab's windows, the windscreen too, are the upper half of its faces.
+            w, c = win[j], cen[j]
+            low = w[:, [0, 1]] + (w[:, [3, 2]] - w[:, [0, 1]]) * 0.5
+            shrunk[j] = w + (c - w) * inset[0]
+            shrunk[j][:, [0, 1]] = low + (c - low) * 0.12
         picked = [picked[i] for i in idx]
         ground = np.column_stack([[v.x_m for v in picked], [v.y_m for v in picked],
                                   np.zeros(len(picked))])
@@ -1048,21 +1127,30 @@ class Renderer:
         vis = b.visible[k]
         colours = b.colours[k]
         glass = b.glass[k]
-        for f in range(15):
-            if f == 10:
-                # Lights and plate on the body's rear and front, before the cabin goes on top.
-                lights = b.lights[k]
-                rear, front = vis[5 + FACE_REAR], vis[5 + FACE_FRONT]
+        # A car's cabin sits on its body: drawn last. A lorry's cab stands ahead of its box,
+        # lower: seen from behind the cab's rear plane (its rear face turned to the camera),
+        # the box is the nearer and goes on last. A lorry's head lights are on its cab: they
+        # go on after it.
+        heavy = b.looks[k].heavy
+        cab_first = heavy and vis[10 + FACE_REAR]
+        lights = b.lights[k]
+        for f in (_CAB_FIRST_ORDER if cab_first else range(15)):
+            if vis[f]:
+                cv2.fillConvexPoly(img, uv16[_FACE_VERTS[f]], colours[f], cv2.LINE_AA, 4)
+                g = _GLASS_OF.get(f)
+                if g is not None:
+                    cv2.fillConvexPoly(img, b.windows16[k, g], glass[g], cv2.LINE_AA, 4)
+            if f == 9:
+                # Lights and plate on the body's rear and front, as soon as the body is drawn.
+                rear, front = vis[5 + FACE_REAR], vis[5 + FACE_FRONT] and not heavy
                 for q in range(5):
                     if (q < 3 and rear) or (q >= 3 and front):
                         cv2.fillConvexPoly(img, uv16[24 + 4 * q:28 + 4 * q], lights[q],
                                            cv2.LINE_AA, 4)
-            if not vis[f]:
-                continue
-            cv2.fillConvexPoly(img, uv16[_FACE_VERTS[f]], colours[f], cv2.LINE_AA, 4)
-            g = _GLASS_OF.get(f)
-            if g is not None:
-                cv2.fillConvexPoly(img, b.windows16[k, g], glass[g], cv2.LINE_AA, 4)
+            if f == 14 and heavy and vis[10 + FACE_FRONT]:
+                for q in (3, 4):
+                    cv2.fillConvexPoly(img, uv16[24 + 4 * q:28 + 4 * q], lights[q],
+                                       cv2.LINE_AA, 4)
         hull = cv2.convexHull(uv16[:24])
         cv2.fillConvexPoly(idbuf, hull, rank, cv2.LINE_8, 4)
         return hull
@@ -1103,7 +1191,7 @@ class Renderer:
         n = len(b.vehicles)
         half_l = np.array([lk.length_m / 2 + 0.1 for lk in b.looks])
         half_w = np.array([lk.width_m / 2 + 0.1 for lk in b.looks])
-        tops = np.array([lk.body_top_m for lk in b.looks])
+        tops = np.array([lk.shadow_top_m for lk in b.looks])
         corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=float)
         foot = np.zeros((n, 4, 3))
         foot[..., 0] = corners[None, :, 0] * half_l[:, None]
@@ -1192,6 +1280,7 @@ _TOP_FACES = np.array([5 + FACE_TOP, 10 + FACE_TOP])
 _GLASS_FACES = np.array([10 + FACE_RIGHT, 10 + FACE_LEFT, 10 + FACE_FRONT, 10 + FACE_REAR])
 _GLASS_OF = {int(f): g for g, f in enumerate(_GLASS_FACES)}
 _GLASS_VERTS = np.stack([_FACE_VERTS[f] for f in _GLASS_FACES])
+_CAB_FIRST_ORDER = (*range(5), *range(10, 15), *range(5, 10))
 
 
 # -- the twin as vehicle states -------------------------------------------------------------------

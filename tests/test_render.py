@@ -108,6 +108,65 @@ def test_vehicle_looks_are_stable_per_id_and_seed():
     assert look_for("m0.17", 4) != a
 
 
+def test_a_long_vehicle_is_a_lorry_a_cab_ahead_of_a_taller_box(setup, scene, background):
+    lk = look_for("m1.4", 3, 12.0)
+    assert lk.kind == "lorry" and lk.heavy and 11.7 <= lk.length_m <= 12.0
+    assert 2.4 < lk.width_m < 2.6 and lk.cab_top_m < lk.height_m
+    chassis, box, cab = lk.solids()
+    # the box behind the cab, both inside the length; the cab at the front, lower than the box
+    assert box[:, 0].min() == pytest.approx(-lk.length_m / 2)
+    assert box[:, 0].max() < cab[:, 0].min() and cab[:, 0].max() == pytest.approx(lk.length_m / 2)
+    assert box[:, 2].max() == pytest.approx(lk.height_m) and cab[:, 2].max() == lk.cab_top_m
+    assert lk.shadow_top_m == lk.height_m
+    # cars stay cars, whatever their SUMO length up to a lorry's
+    assert all(not look_for(f"m0.{i}", 3, 6.5).heavy for i in range(20))
+    assert look_for("m0.3", 3) == look_for("m0.3", 3, 5.0)
+    # drawn: a lorry at the same place covers far more of the image than a car
+    r = renderer(setup, scene, background)
+    car = RenderVehicle("m0.1", -60.0, -1.75, 0.0, 25.0, 5.0)
+    lorry = RenderVehicle("m1.4", -60.0, -1.75, 0.0, 25.0, 12.0)
+    (tc,), (tl,) = r.render([car]).truth, r.render([lorry]).truth
+    assert tl.kind == "lorry" and tc.kind != "lorry"
+    area = [(t.box_px[2] - t.box_px[0]) * (t.box_px[3] - t.box_px[1]) for t in (tc, tl)]
+    assert area[1] > 2.5 * area[0]
+
+
+def test_a_lorry_seen_from_behind_hides_its_cab_behind_its_box(setup, scene, background):
+    # a white box and a coloured cab: where the cab's rear face lies behind the box, the image
+    # shows the box
+    def coloured(c):
+        return max(c) - min(c) > 60
+
+    vid = next(f"m1.{i}" for i in range(500)
+               if min(look_for(f"m1.{i}", 0, 12.0).box_colour_bgr) > 200
+               and coloured(look_for(f"m1.{i}", 0, 12.0).colour_bgr))
+    lk = look_for(vid, 0, 12.0)
+    image = renderer(setup, scene, background).render(
+        [RenderVehicle(vid, -80.0, -1.75, 0.0, 25.0, 12.0)]).image
+    cam = setup.camera
+    behind = np.array([[-80.0 + lk.length_m / 2 - lk.cab_length_m, -1.75, z]
+                       for z in (1.0, 1.8, 2.5)])
+    for u, v in cam.camera_to_pixels(cam.to_camera(behind)):
+        px = image[int(round(v)), int(round(u))].astype(int)
+        assert px.min() > 100 and px.max() - px.min() < 20, (u, v, px)
+
+
+def test_a_lorry_coming_shows_its_head_lights_on_its_cab(setup, scene):
+    from services.perception.train import turn_round
+
+    vid = next(f"m1.{i}" for i in range(500)
+               if max(c := look_for(f"m1.{i}", 0, 12.0).colour_bgr) - min(c) > 60)
+    lk = look_for(vid, 0, 12.0)
+    cam = turn_round(setup.camera)
+    r = Renderer(cam, scene, effects=Effects.none(), supersample=1)
+    image = r.render([RenderVehicle(vid, -60.0, -1.75, 0.0, 25.0, 12.0)]).image
+    quads = lk.lights()[3:] + np.array([-60.0, -1.75, 0.0])
+    for centre in quads.mean(axis=1):
+        u, v = cam.camera_to_pixels(cam.to_camera(centre[None]))[0]
+        px = image[int(round(v)), int(round(u))].astype(int)
+        assert px.min() > 150 and px.max() - px.min() < 30, (u, v, px)  # a head light
+
+
 def traffic(t_s: float) -> list[RenderVehicle]:
     cars = [RenderVehicle(f"m0.{i}", -90.0 + 17.0 * i + 27.0 * t_s, -1.75, 0.0, 27.0)
             for i in range(14)]

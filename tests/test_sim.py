@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import xml.etree.ElementTree as ET
 
@@ -37,6 +38,31 @@ def test_mainline_of_a_seed_does_not_depend_on_ramp_demand():
     main_a = [t for t in make_trips(a.params, 1, 3) if not t.ramp]
     main_b = [t for t in make_trips(b.params, 1, 3) if not t.ramp]
     assert main_a == main_b and len(main_a) > 100
+
+
+def test_lorries_are_drawn_from_their_own_stream_and_run_in_sumo_with_their_length():
+    from sim.demand import VTYPE_HEAVY, vtypes_xml
+    from sim.render import TwinFeed
+    from sim.runner import open_arm
+
+    cars = config.load(overrides=SHORT)
+    mixed = config.load(overrides=SHORT + ["sim.heavy.share=0.3"])
+    a, b = make_trips(cars.params, 1, 3), make_trips(mixed.params, 1, 3)
+    # the same vehicles at the same times at the same speeds; only some are lorries
+    assert [dataclasses.replace(t, heavy=False) for t in b] == a
+    assert not any(t.heavy for t in a) and not any(t.heavy for t in b if t.ramp)
+    main = [t for t in b if not t.ramp]
+    assert 0.2 < sum(t.heavy for t in main) / len(main) < 0.4
+    assert VTYPE_HEAVY not in vtypes_xml(cars.params)
+    assert f'id="{VTYPE_HEAVY}"' in vtypes_xml(mixed.params)
+    with open_arm(mixed, 3) as sim:
+        feed = TwinFeed(sim)
+        assert feed.advance_to(80.0)
+        lengths = {v.vehicle_id: v.length_m for v in feed.states_at(80.0)}
+    heavy = {t.vehicle_id for t in main if t.heavy}
+    seen = [lengths[v] for v in lengths if v in heavy]
+    assert seen and all(ln == pytest.approx(12.0) for ln in seen)
+    assert all(ln == pytest.approx(5.0) for v, ln in lengths.items() if v not in heavy)
 
 
 def _station(road: str, pos: float, site: config.Site) -> float:
