@@ -266,3 +266,52 @@ def test_training_a_few_steps_is_reproducible(tiny_dataset):
     assert len(a) == 3 and all(math.isfinite(h["total"]) for h in a)
     assert a == b
     assert [h["total"] for h in other] != [h["total"] for h in a]
+
+
+def test_training_command_refuses_bad_arguments_by_name(tmp_path, capsys):
+    from services.perception.train import main
+
+    assert main([]) == 2
+    assert "--out FOLDER is needed" in capsys.readouterr().err
+    assert main(["--score", str(tmp_path / "none.pt")]) == 2
+    err = capsys.readouterr().err
+    assert "--score" in err and "none.pt" in err
+    assert main(["--out", str(tmp_path), "--heavy-share", "0.7"]) == 2
+    assert "--heavy-share 0.7" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_turned_round_camera_sees_the_traffic_coming():
+    from rampguide import config
+    from services.perception.camera import CameraSetup
+    from services.perception.train import turn_round
+    from sim.render import Effects, Renderer, RenderVehicle, RoadScene
+
+    cfg = config.load()
+    site = CameraSetup.from_site_values(cfg.site_values).camera
+    cam = turn_round(site)
+    assert cam.x_m > site.x_m + 100 and 160 < (cam.yaw_deg - site.yaw_deg) < 180
+    r = Renderer(cam, RoadScene.from_site(cfg.site), effects=Effects.none(), supersample=1)
+    # mainline cars upstream of the gore (heading +x): in the turned camera's view, nearer
+    # ones lower in the image, all seen from the front (the camera looks along -x)
+    cars = [RenderVehicle(f"m0.{i}", x, -1.75, 0.0, 25.0) for i, x in enumerate((-120.0, -70.0))]
+    truth = {t.vehicle_id: t for t in r.render(cars).truth}
+    assert set(truth) == {"m0.0", "m0.1"}
+    assert truth["m0.1"].box_px[3] > truth["m0.0"].box_px[3]
+    view = np.array([math.cos(math.radians(cam.yaw_deg)), math.sin(math.radians(cam.yaw_deg))])
+    assert view @ np.array([1.0, 0.0]) < -0.9
+
+
+def test_the_training_data_cache_key_changes_with_the_renderer(tmp_path, monkeypatch):
+    from services.perception import train as tr
+
+    for rel in tr.RENDER_SOURCES:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_bytes((tr.ROOT / rel).read_bytes())
+    monkeypatch.setattr(tr, "ROOT", tmp_path)
+    before = DataConfig().key()
+    assert DataConfig().key() == before
+    assert DataConfig(heavy_share=0.12).key() != before
+    with open(tmp_path / "sim/render.py", "a") as fh:
+        fh.write("\n# a changed renderer\n")
+    assert DataConfig().key() != before

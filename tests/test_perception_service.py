@@ -163,6 +163,14 @@ def test_tracking_evaluation_scores_every_variant(tmp_path):
     assert (tmp_path / "metrics.json").is_file()
 
 
+def test_tracking_evaluation_refuses_a_lorry_share_out_of_range(tmp_path, capsys):
+    from services.perception.evaluate import main
+
+    assert main(["--heavy-share", "0.9", "--out", str(tmp_path / "e")]) == 2
+    assert "--heavy-share 0.9" in capsys.readouterr().err
+    assert not (tmp_path / "e").exists()
+
+
 @pytest.mark.skipif(not (VIDEO / "highway_cctv_320x240_25fps.avi").is_file(),
                     reason="the shared CCTV clip is not here")
 def test_real_cctv_clip_gives_crossing_tracks_and_a_contact_sheet(tmp_path):

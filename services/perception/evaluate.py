@@ -214,7 +214,8 @@ TUNE_GRID = {
 TUNING_SEEDS = (9, 10, 11)  # not training's (1-8, 1001), nor the held-out ones (2001+, 2101)
 
 
-def tune(weights: str | None, frames: int, log=print) -> dict[str, Any]:
+def tune(weights: str | None, frames: int, log=print, heavy_share: float = 0.0
+         ) -> dict[str, Any]:
     """Choose the detector threshold and the default tracker's high_score and max_cost by HOTA
     on tuning sequences of their own (seeds TUNING_SEEDS, each through a camera and weather
     drawn the way training draws them: services/perception/train.py's jitter_camera and
@@ -229,6 +230,8 @@ def tune(weights: str | None, frames: int, log=print) -> dict[str, Any]:
     from sim.arm import geometry
 
     cfg = config.load()
+    if heavy_share:
+        cfg = cfg.with_overrides({"sim.heavy.share": heavy_share})
     base = CameraSetup.from_site_values(cfg.site_values).camera
     detector = Detector(weights, score_threshold=min(TUNE_GRID["score_threshold"]))
     roadmap = RoadMap.from_site(cfg.site, geometry(cfg))
@@ -266,7 +269,8 @@ def tune(weights: str | None, frames: int, log=print) -> dict[str, Any]:
 
 def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
         log=print, *, paper_threshold: float | None = None,
-        default_params: dict[str, float] | None = None) -> dict[str, Any]:
+        default_params: dict[str, float] | None = None,
+        heavy_share: float = 0.0) -> dict[str, Any]:
     import torch
 
     from rampguide import config
@@ -277,6 +281,8 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
 
     torch.set_num_threads(1)
     cfg = config.load()
+    if heavy_share:
+        cfg = cfg.with_overrides({"sim.heavy.share": heavy_share})
     base = CameraSetup.from_site_values(cfg.site_values).camera
     variants = variant_settings(paper_threshold, default_params)
     thresholds = {name: _tracker_params(v)[0].low_score for name, v in variants.items()}
@@ -337,7 +343,8 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
     det_ms = float(np.median(det_cpu) * 1e3)
     payload = {"variants": summary, "seeds": list(seeds), "frames_per_sequence": frames,
                "detect_cpu_ms_median": det_ms, "range_m": RANGE_M,
-               "min_visibility": MIN_VISIBILITY, "calibration_seed": CALIBRATION_SEED}
+               "min_visibility": MIN_VISIBILITY, "calibration_seed": CALIBRATION_SEED,
+               "heavy_share": heavy_share}
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(payload, indent=2))
     table = markdown(payload)
@@ -353,7 +360,10 @@ def markdown(payload: dict) -> str:
             ("track_cpu_ms_median", "association ms/frame")]
     lines = [f"Held-out seeds {payload['seeds']}, {payload['frames_per_sequence']} frames each "
              f"(25 fps); vehicles within {payload['range_m']:g} m and at least "
-             f"{payload['min_visibility']:g} visible. Detection + embedding "
+             f"{payload['min_visibility']:g} visible"
+             + (f"; lorries {payload['heavy_share']:.0%} of the mainline"
+                if payload.get("heavy_share") else "")
+             + ". Detection + embedding "
              f"{payload['detect_cpu_ms_median']:.1f} ms CPU per frame (median, one thread).",
              "", "| tracker | " + " | ".join(c[1] for c in cols) + " |",
              "|---|" + "---|" * len(cols)]
@@ -378,7 +388,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="first choose the detector threshold and tracker gates on tuning "
                          f"sequences of their own (seeds {TUNING_SEEDS}, cameras drawn as in "
                          "training) and score the held-out ones with that choice")
+    ap.add_argument("--heavy-share", type=float, default=0.0, metavar="S",
+                    help="share of mainline vehicles that are lorries in the held-out "
+                         "sequences (sim.heavy.share; default 0: the site's fleet, cars only)")
     args = ap.parse_args(argv)
+    if not 0.0 <= args.heavy_share <= 0.5:
+        print(f"error: --heavy-share {args.heavy_share:g}: must be in 0..0.5", file=sys.stderr)
+        return 2
     seeds = tuple(HELDOUT_SEEDS[0] + i for i in range(max(1, args.seeds)))
     t0 = time.perf_counter()
 
@@ -389,13 +405,14 @@ def main(argv: list[str] | None = None) -> int:
         paper_thr = default_params = None
         tuned = None
         if args.tune:
-            tuned = tune(args.weights, args.frames, log=log)
+            tuned = tune(args.weights, args.frames, log=log, heavy_share=args.heavy_share)
             paper_thr = tuned["best"]["paper"]["score_threshold"]
             b = tuned["best"]["default"]
             default_params = {"low_score": b["score_threshold"],
                               "high_score": b["high_score"], "max_cost": b["max_cost"]}
         res = run(args.weights, args.out, args.frames, seeds, log=log,
-                  paper_threshold=paper_thr, default_params=default_params)
+                  paper_threshold=paper_thr, default_params=default_params,
+                  heavy_share=args.heavy_share)
         if tuned is not None:
             (args.out / "tuning.json").write_text(json.dumps(tuned, indent=1))
     except (OSError, ValueError) as err:

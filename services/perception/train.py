@@ -4,13 +4,21 @@ roadside camera (sim/render.py), and the held-out detection score.
     python -m services.perception.train --out services/perception/weights/ [--minutes M] [--seed S]
         [--init WEIGHTS]   (start from trained weights; services/perception/finetune.py
                             fine-tunes them on a real site's pseudo-labelled video)
+        [--heavy-share S] [--reversed-cameras N]
+                           (lorries among the mainline vehicles, default 0; cameras per
+                            seed turned round to see the traffic coming, default 0)
+    python -m services.perception.train --score WEIGHTS [--heavy-share S]
+                           (score weights on the held-out seed, train nothing)
 
-Data: for each training seed one SUMO arm (demand drawn around the site's), seen through several
-cameras at once: the site's own camera and cameras whose pose, field of view, sun and realism
-effects (shake, illumination, noise, blur) are drawn around it, so that the detector does not
-learn one background by heart. Frames come in pairs a few frames apart (for the identity loss);
-pairs are spaced seconds apart so the traffic changes between them. Frames and labels are cached
-under out/perception-data/ (never in the repository), keyed by the data configuration.
+Data: for each training seed one SUMO arm (demand drawn around the site's; with
+--heavy-share, a share of its mainline vehicles lorries), seen through several cameras at
+once: the site's own camera and cameras whose pose, field of view, sun and realism effects
+(shake, illumination, noise, blur) are drawn around it, so that the detector does not learn
+one background by heart (with --reversed-cameras, the last of them turned round, turn_round,
+so that it sees vehicles from the front too). Frames come in pairs a few
+frames apart (for the identity loss); pairs are spaced seconds apart so the traffic changes
+between them. Frames and labels are cached under out/perception-data/ (never in the
+repository), keyed by the data configuration.
 
 Losses: DNN1 on random crops of each pair (scaled, flipped, colour-jittered alike): the focal loss
 of CenterNet on the centre heatmap (Gaussian bumps, Law and Deng's penalty reduction; vehicles
@@ -72,6 +80,8 @@ __all__ = [
 ]
 
 ROOT = Path(__file__).resolve().parents[2]
+# What the rendered training frames are made by (their cache key includes these files).
+RENDER_SOURCES = ("sim/render.py", "sim/demand.py", "sim/network.py")
 DATA_CACHE = ROOT / "out" / "perception-data"
 
 # Which ground-truth boxes teach the detector what a vehicle is. Smaller or more hidden ones are
@@ -107,19 +117,33 @@ class DataConfig:
 
     train_seeds: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7, 8)
     cameras_per_seed: int = 8           # the first is the site's camera, the others jittered
+    # the last this many jittered cameras of a seed are turned round (turn_round): a pole
+    # further down the road (still before the gore) looking back up it, so that vehicles are
+    # seen coming, from the front. 0 for the committed weights: with 2 (and lorries) the
+    # held-out HOTA fell from 0.780 to 0.749 (docs/PERCEPTION.md, "Lorries and oncoming
+    # traffic in training").
+    reversed_cameras: int = 0
     pairs_per_camera: int = 15
     first_pair_s: float = 100.0         # simulated time of the first pair (traffic built up)
     pair_every_s: float = 2.0
     max_pair_gap_frames: int = 3        # the second frame of a pair is 1..this frames later
     mainline_vph: tuple[float, float] = (1500.0, 2500.0)  # demand drawn per seed in this range
     ramp_vph: tuple[float, float] = (250.0, 650.0)
+    # Share of mainline vehicles that are lorries (sim.heavy.share), in training and held out:
+    # the site's own fleet is passenger cars, a real motorway's is not (the CCTV clip has one).
+    # 0 for the committed weights: 0.12 was measured (same section of docs/PERCEPTION.md).
+    heavy_share: float = 0.0
     heldout_seed: int = 1001
     heldout_pairs: int = 20
     heldout_pair_every_s: float = 1.5
 
     def key(self) -> str:
-        text = json.dumps(dataclasses.asdict(self), sort_keys=True)
-        return hashlib.sha256(text.encode()).hexdigest()[:12]
+        """The cache key: this configuration and the source of what draws the frames (the
+        renderer, the demand, the network), so that a changed renderer renders afresh."""
+        h = hashlib.sha256(json.dumps(dataclasses.asdict(self), sort_keys=True).encode())
+        for rel in RENDER_SOURCES:
+            h.update((ROOT / rel).read_bytes())
+        return h.hexdigest()[:12]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -347,6 +371,19 @@ def jitter_camera(base: Any, rng: np.random.Generator) -> Any:
         focal_px=base.focal_px * float(rng.uniform(0.85, 1.2)))
 
 
+# A turned-round camera stands this much further down the road and looks back up it.
+TURN_ROUND_SHIFT_M = 108.0
+TURN_ROUND_YAW_DEG = 168.0   # half a turn, less the angle at which the pole beside the ramp sees
+                             # the road
+
+
+def turn_round(cam: Any) -> Any:
+    """The camera moved down the road and turned to look back up it: the traffic comes towards
+    it (a real pole may look either way, and a CCTV view often holds both carriageways)."""
+    return dataclasses.replace(cam, x_m=cam.x_m + TURN_ROUND_SHIFT_M,
+                               yaw_deg=cam.yaw_deg + TURN_ROUND_YAW_DEG)
+
+
 def jitter_effects(rng: np.random.Generator) -> Any:
     from sim.render import Effects
 
@@ -379,10 +416,13 @@ def render_dataset(dcfg: DataConfig, log: Callable[[str], None] | None = None) -
         mainline = float(rng.uniform(*dcfg.mainline_vph))
         ramp = float(rng.uniform(*dcfg.ramp_vph))
         cfg = base_cfg.with_overrides({"sim.mainline_vph": round(mainline),
-                                       "sim.ramp_vph": round(ramp)})
+                                       "sim.ramp_vph": round(ramp),
+                                       "sim.heavy.share": dcfg.heavy_share})
         renderers = []
         for k in range(dcfg.cameras_per_seed):
             cam = setup.camera if k == 0 else jitter_camera(setup.camera, rng)
+            if k > 0 and k >= dcfg.cameras_per_seed - dcfg.reversed_cameras:
+                cam = turn_round(cam)
             fx = Effects() if k == 0 else jitter_effects(rng)
             renderers.append(Renderer(cam, scene, effects=fx, seed=seed * 100 + k,
                                       frame_rate_hz=setup.frame_rate_hz))
@@ -441,7 +481,7 @@ def heldout_frames(dcfg: DataConfig, seed: int | None = None, n_pairs: int | Non
     from sim.render import Renderer, RoadScene, TwinFeed
     from sim.runner import open_arm
 
-    cfg = _site_config()
+    cfg = _site_config().with_overrides({"sim.heavy.share": dcfg.heavy_share})
     setup = CameraSetup.from_site_values(cfg.site_values)
     seed = dcfg.heldout_seed if seed is None else seed
     n_pairs = dcfg.heldout_pairs if n_pairs is None else n_pairs
@@ -915,6 +955,7 @@ def evaluate(model: PerceptionModel, pairs: Sequence[tuple[Any, Any]],
     lowest = min([score_threshold, *sweep_thresholds])
     counts_at = {thr: [0, 0, 0] for thr in sorted({score_threshold, *sweep_thresholds})}
     bands = {"h<8": [0, 0], "8<=h<16": [0, 0], "h>=16": [0, 0]}
+    kinds = {"lorry": [0, 0], "car": [0, 0]}
     same: list[float] = []
     other: list[float] = []
     top1 = [0, 0]
@@ -939,6 +980,10 @@ def evaluate(model: PerceptionModel, pairs: Sequence[tuple[Any, Any]],
                                       ("h>=16", heights >= 16)):
                         bands[name][0] += int((found & req & sel).sum())
                         bands[name][1] += int((req & sel).sum())
+                    lorry = np.array([t.kind == "lorry" for t in fr.truth], dtype=bool)
+                    for name, sel in (("lorry", lorry), ("car", ~lorry)):
+                        kinds[name][0] += int((found & req & sel).sum())
+                        kinds[name][1] += int((req & sel).sum())
                     hits = (matched >= 0) & counts
                     ids = np.array([fr.truth[j].vehicle_id if j >= 0 else "" for j in matched])
                     per_frame.append((emb[keep][hits], ids[hits]))
@@ -974,6 +1019,8 @@ def evaluate(model: PerceptionModel, pairs: Sequence[tuple[Any, Any]],
                                for thr, c in counts_at.items()},
         "recall_by_height_px": {k: (v[0] / v[1] if v[1] else None) for k, v in bands.items()},
         "vehicles_by_height_px": {k: v[1] for k, v in bands.items()},
+        "recall_by_kind": {k: (v[0] / v[1] if v[1] else None) for k, v in kinds.items()},
+        "vehicles_by_kind": {k: v[1] for k, v in kinds.items()},
         "embedding": {
             "same_vehicle_cos_mean": float(np.mean(same)) if same else None,
             "other_vehicle_cos_mean": float(np.mean(other)) if other else None,
@@ -1003,10 +1050,32 @@ def load_or_render(dcfg: DataConfig, cache: Path | None, log: Callable[[str], No
     return ds
 
 
+def _log_scores(log: Callable[[str], None], dcfg: DataConfig, scores: Mapping[str, Any]
+                ) -> None:
+    log(f"scoring on held-out seed {dcfg.heldout_seed} ({dcfg.heldout_pairs} frame pairs, "
+        f"the site's camera, lorries {dcfg.heavy_share:.0%} of the mainline)")
+    log(f"held-out: precision {scores['precision']:.3f}, recall {scores['recall']:.3f} at IoU "
+        f"0.5 ({scores['true_positives']} hits, {scores['false_positives']} false alarms, "
+        f"{scores['false_negatives']} misses); recall by height "
+        + ", ".join(f"{k}: {v:.2f}" for k, v in scores["recall_by_height_px"].items()
+                    if v is not None)
+        + "; by kind " + ", ".join(f"{k}: {v:.2f} of {scores['vehicles_by_kind'][k]}"
+                                   for k, v in scores["recall_by_kind"].items()
+                                   if v is not None))
+    log("  precision / recall by score threshold: "
+        + ", ".join(f"{k}: {v['precision']:.3f} / {v['recall']:.3f}"
+                    for k, v in scores["by_score_threshold"].items()))
+    emb = scores["embedding"]
+    log(f"embeddings: cos same vehicle {emb['same_vehicle_cos_mean']:.3f}, other vehicles "
+        f"{emb['other_vehicle_cos_mean']:.3f}; best match is itself {emb['top1_share']:.3f}, "
+        f"Hungarian right {emb['hungarian_share']:.3f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.perception.train",
                                  description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, required=True, help="folder for the weights")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="folder for the weights (needed unless --score)")
     ap.add_argument("--minutes", type=float, default=90.0,
                     help="wall-time cap of the training steps (rendering not included)")
     ap.add_argument("--seed", type=int, default=0, help="training seed (batches, init)")
@@ -1017,19 +1086,43 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data-cache", type=Path, default=DATA_CACHE,
                     help="where rendered frames are cached (default out/perception-data)")
     ap.add_argument("--no-cache", action="store_true", help="render without caching")
+    ap.add_argument("--heavy-share", type=float, default=DataConfig.heavy_share, metavar="S",
+                    help="share of mainline vehicles that are lorries, in the training data "
+                         f"and the held-out seed (default {DataConfig.heavy_share:g})")
+    ap.add_argument("--reversed-cameras", type=int, default=DataConfig.reversed_cameras,
+                    metavar="N", help="of each seed's cameras, this many turned round to face "
+                    f"the traffic (default {DataConfig.reversed_cameras})")
+    ap.add_argument("--score", type=Path, default=None, metavar="WEIGHTS",
+                    help="train nothing: score these weights (a perception.pt) on the held-out "
+                         "seed and print it")
     args = ap.parse_args(argv)
     if args.minutes <= 0 or args.steps < 1 or args.threads < 1:
         print("error: --minutes must be > 0, --steps and --threads >= 1", file=sys.stderr)
         return 2
-    if args.init is not None and not args.init.is_file():
-        print(f"error: {args.init}: no such weights file", file=sys.stderr)
+    if args.out is None and args.score is None:
+        print("error: --out FOLDER is needed (or --score WEIGHTS)", file=sys.stderr)
         return 2
+    if not 0 <= args.reversed_cameras < DataConfig.cameras_per_seed:
+        print(f"error: --reversed-cameras {args.reversed_cameras}: must be in 0.."
+              f"{DataConfig.cameras_per_seed - 1}", file=sys.stderr)
+        return 2
+    if not 0.0 <= args.heavy_share <= 0.5:
+        print(f"error: --heavy-share {args.heavy_share:g}: must be in 0..0.5", file=sys.stderr)
+        return 2
+    for name in ("init", "score"):
+        path = getattr(args, name)
+        if path is not None and not path.is_file():
+            print(f"error: --{name} {path}: no such weights file", file=sys.stderr)
+            return 2
 
     def log(msg: str) -> None:
         print(msg, flush=True)
 
     torch.set_num_threads(args.threads)
-    dcfg = DataConfig()
+    dcfg = DataConfig(heavy_share=args.heavy_share, reversed_cameras=args.reversed_cameras)
+    if args.score is not None:
+        _log_scores(log, dcfg, evaluate(load_model(args.score), heldout_frames(dcfg)))
+        return 0
     tcfg = dataclasses.replace(TrainConfig(), steps=args.steps, seed=args.seed,
                                threads=args.threads)
     t_start = time.perf_counter()
@@ -1053,22 +1146,9 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     save_model(res.model, out / WEIGHTS_FILE)
     export_torchscript(res.model, out / TORCHSCRIPT_FILE)
-    log(f"scoring on held-out seed {dcfg.heldout_seed} ({dcfg.heldout_pairs} frame pairs, "
-        "the site's camera)")
     t_eval = time.perf_counter()
     scores = evaluate(res.model, heldout_frames(dcfg))
-    log(f"held-out: precision {scores['precision']:.3f}, recall {scores['recall']:.3f} at IoU "
-        f"0.5 ({scores['true_positives']} hits, {scores['false_positives']} false alarms, "
-        f"{scores['false_negatives']} misses); recall by height "
-        + ", ".join(f"{k}: {v:.2f}" for k, v in scores["recall_by_height_px"].items()
-                    if v is not None))
-    log("  precision / recall by score threshold: "
-        + ", ".join(f"{k}: {v['precision']:.3f} / {v['recall']:.3f}"
-                    for k, v in scores["by_score_threshold"].items()))
-    emb = scores["embedding"]
-    log(f"embeddings: cos same vehicle {emb['same_vehicle_cos_mean']:.3f}, other vehicles "
-        f"{emb['other_vehicle_cos_mean']:.3f}; best match is itself {emb['top1_share']:.3f}, "
-        f"Hungarian right {emb['hungarian_share']:.3f}")
+    _log_scores(log, dcfg, scores)
     final = _mean_losses(res.history[-100:]) if res.history else {}
     report = {
         "command": "python -m services.perception.train " + " ".join(argv or sys.argv[1:]),
