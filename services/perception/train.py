@@ -15,10 +15,10 @@ Data: for each training seed one SUMO arm (demand drawn around the site's; with
 once: the site's own camera and cameras whose pose, field of view, sun and realism effects
 (shake, illumination, noise, blur) are drawn around it, so that the detector does not learn
 one background by heart (with --reversed-cameras, the last of them turned round, turn_round,
-so that it sees vehicles from the front too). Frames come in pairs a few
-frames apart (for the identity loss); pairs are spaced seconds apart so the traffic changes
-between them. Frames and labels are cached under out/perception-data/ (never in the
-repository), keyed by the data configuration.
+so that it sees vehicles from the front too). Frames come in pairs a few frames apart (for the
+identity loss); pairs are spaced seconds apart so the traffic changes between them. Frames and
+labels are cached under out/perception-data/ (never in the repository), keyed by the data
+configuration and the source of the renderer, the demand and the network (RENDER_SOURCES).
 
 Losses: DNN1 on random crops of each pair (scaled, flipped, colour-jittered alike): the focal loss
 of CenterNet on the centre heatmap (Gaussian bumps, Law and Deng's penalty reduction; vehicles
