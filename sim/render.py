@@ -353,31 +353,34 @@ def look_for(vehicle_id: str, seed: int, max_length_m: float = 5.0) -> Look:
     body_top = 0.30 + body_share * (height - 0.30) * float(rng.uniform(0.92, 1.05))
     cab0 = -length / 2 + cabin_r[0] * length
     cab1 = -length / 2 + cabin_r[1] * length
-    colours = np.array([c for c, _ in PALETTE])
-    weights = np.array([w for _, w in PALETTE])
-    base = colours[int(rng.choice(len(PALETTE), p=weights / weights.sum()))]
-    tint = base * float(rng.uniform(0.9, 1.06)) + rng.normal(0.0, 4.0, 3)
-    colour = tuple(float(c) for c in np.clip(tint, 8, 250))
-    return Look(name, length, width, height, body_top, cab0, cab1, wind_m, rear_m,
-                colour)  # type: ignore[arg-type]
+    colour = _tint(rng, _pick_colour(rng, PALETTE), 1.06)
+    return Look(name, length, width, height, body_top, cab0, cab1, wind_m, rear_m, colour)
 
 
 def _lorry_look(rng: np.random.Generator, sumo_length_m: float) -> Look:
     length = sumo_length_m - float(rng.uniform(0.0, 0.3))
-    cab_colours = np.array([c for c, _ in PALETTE])
-    cab_w = np.array([w for _, w in PALETTE])
-    box_colours = np.array([c for c, _ in CARGO_PALETTE])
-    box_w = np.array([w for _, w in CARGO_PALETTE])
-    cab = cab_colours[int(rng.choice(len(PALETTE), p=cab_w / cab_w.sum()))]
-    box = box_colours[int(rng.choice(len(CARGO_PALETTE), p=box_w / box_w.sum()))]
-    cab = np.clip(cab * float(rng.uniform(0.9, 1.06)) + rng.normal(0.0, 4.0, 3), 8, 250)
-    box = np.clip(box * float(rng.uniform(0.9, 1.04)) + rng.normal(0.0, 4.0, 3), 8, 250)
+    cab = _pick_colour(rng, PALETTE)
+    box = _pick_colour(rng, CARGO_PALETTE)
+    cab_colour, box_colour = _tint(rng, cab, 1.06), _tint(rng, box, 1.04)
     return Look("lorry", length, float(rng.uniform(*HEAVY_WIDTH_M)),
-                float(rng.uniform(*HEAVY_BOX_TOP_M)), 1.25, 0.0, 0.0, 0.25, 0.0,
-                tuple(float(c) for c in cab),  # type: ignore[arg-type]
+                float(rng.uniform(*HEAVY_BOX_TOP_M)), 1.25, 0.0, 0.0, 0.25, 0.0, cab_colour,
                 heavy=True, cab_length_m=float(rng.uniform(*HEAVY_CAB_LENGTH_M)),
-                cab_top_m=float(rng.uniform(*HEAVY_CAB_TOP_M)),
-                box_colour_bgr=tuple(float(c) for c in box))  # type: ignore[arg-type]
+                cab_top_m=float(rng.uniform(*HEAVY_CAB_TOP_M)), box_colour_bgr=box_colour)
+
+
+def _pick_colour(rng: np.random.Generator,
+                 palette: tuple[tuple[tuple[float, float, float], float], ...]) -> np.ndarray:
+    """One colour of a palette of (colour, how common) pairs, drawn by how common it is."""
+    weights = np.array([w for _, w in palette])
+    return np.array(palette[int(rng.choice(len(palette), p=weights / weights.sum()))][0])
+
+
+def _tint(rng: np.random.Generator, base: np.ndarray, brightest: float
+          ) -> tuple[float, float, float]:
+    """A colour varied about base: its brightness by 0.9..brightest, each channel by noise."""
+    tint = base * float(rng.uniform(0.9, brightest)) + rng.normal(0.0, 4.0, 3)
+    r, g, b = (float(c) for c in np.clip(tint, 8, 250))
+    return r, g, b
 
 
 # -- the road -------------------------------------------------------------------------------------
@@ -1133,6 +1136,7 @@ class Renderer:
         # go on after it.
         heavy = b.looks[k].heavy
         cab_first = heavy and vis[10 + FACE_REAR]
+        front_face, front_after = (10 + FACE_FRONT, 14) if heavy else (5 + FACE_FRONT, 9)
         lights = b.lights[k]
         for f in (_CAB_FIRST_ORDER if cab_first else range(15)):
             if vis[f]:
@@ -1140,14 +1144,13 @@ class Renderer:
                 g = _GLASS_OF.get(f)
                 if g is not None:
                     cv2.fillConvexPoly(img, b.windows16[k, g], glass[g], cv2.LINE_AA, 4)
-            if f == 9:
-                # Lights and plate on the body's rear and front, as soon as the body is drawn.
-                rear, front = vis[5 + FACE_REAR], vis[5 + FACE_FRONT] and not heavy
-                for q in range(5):
-                    if (q < 3 and rear) or (q >= 3 and front):
-                        cv2.fillConvexPoly(img, uv16[24 + 4 * q:28 + 4 * q], lights[q],
-                                           cv2.LINE_AA, 4)
-            if f == 14 and heavy and vis[10 + FACE_FRONT]:
+            # Tail lights and plate (quads 0-2) on the body's rear as soon as the body is
+            # drawn; head lights (3-4) on the face in front: a car's body, a lorry's cab.
+            if f == 9 and vis[5 + FACE_REAR]:
+                for q in range(3):
+                    cv2.fillConvexPoly(img, uv16[24 + 4 * q:28 + 4 * q], lights[q],
+                                       cv2.LINE_AA, 4)
+            if f == front_after and vis[front_face]:
                 for q in (3, 4):
                     cv2.fillConvexPoly(img, uv16[24 + 4 * q:28 + 4 * q], lights[q],
                                        cv2.LINE_AA, 4)

@@ -229,9 +229,7 @@ def tune(weights: str | None, frames: int, log=print, heavy_share: float = 0.0
     from services.perception.train import jitter_camera, jitter_effects
     from sim.arm import geometry
 
-    cfg = config.load()
-    if heavy_share:
-        cfg = cfg.with_overrides({"sim.heavy.share": heavy_share})
+    cfg = config.load().with_overrides({"sim.heavy.share": heavy_share})
     base = CameraSetup.from_site_values(cfg.site_values).camera
     detector = Detector(weights, score_threshold=min(TUNE_GRID["score_threshold"]))
     roadmap = RoadMap.from_site(cfg.site, geometry(cfg))
@@ -280,9 +278,7 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
     from sim.arm import geometry
 
     torch.set_num_threads(1)
-    cfg = config.load()
-    if heavy_share:
-        cfg = cfg.with_overrides({"sim.heavy.share": heavy_share})
+    cfg = config.load().with_overrides({"sim.heavy.share": heavy_share})
     base = CameraSetup.from_site_values(cfg.site_values).camera
     variants = variant_settings(paper_threshold, default_params)
     thresholds = {name: _tracker_params(v)[0].low_score for name, v in variants.items()}
@@ -392,8 +388,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="share of mainline vehicles that are lorries in the held-out "
                          "sequences (sim.heavy.share; default 0: the site's fleet, cars only)")
     args = ap.parse_args(argv)
-    if not 0.0 <= args.heavy_share <= 0.5:
-        print(f"error: --heavy-share {args.heavy_share:g}: must be in 0..0.5", file=sys.stderr)
+    from services.perception.train import heavy_share_problem
+
+    if (why := heavy_share_problem(args.heavy_share)) is not None:
+        print(f"error: {why}", file=sys.stderr)
         return 2
     seeds = tuple(HELDOUT_SEEDS[0] + i for i in range(max(1, args.seeds)))
     t0 = time.perf_counter()

@@ -371,6 +371,17 @@ def jitter_camera(base: Any, rng: np.random.Generator) -> Any:
         focal_px=base.focal_px * float(rng.uniform(0.85, 1.2)))
 
 
+def heavy_share_problem(share: float) -> str | None:
+    """Why a --heavy-share value is refused (outside the range of the config key
+    sim.heavy.share), or None."""
+    from rampguide import config
+
+    key = config.param_keys()["sim.heavy.share"]
+    if key.lo <= share <= key.hi:
+        return None
+    return f"--heavy-share {share:g}: must be in {key.lo:g}..{key.hi:g}"
+
+
 # A turned-round camera stands this much further down the road and looks back up it.
 TURN_ROUND_SHIFT_M = 108.0
 TURN_ROUND_YAW_DEG = 168.0   # half a turn, less the angle at which the pole beside the ramp sees
@@ -975,15 +986,14 @@ def evaluate(model: PerceptionModel, pairs: Sequence[tuple[Any, Any]],
                     c[2] += int((req & ~found).sum())
                     if thr != score_threshold:
                         continue
-                    for name, sel in (("h<8", heights < 8),
-                                      ("8<=h<16", (heights >= 8) & (heights < 16)),
-                                      ("h>=16", heights >= 16)):
-                        bands[name][0] += int((found & req & sel).sum())
-                        bands[name][1] += int((req & sel).sum())
                     lorry = np.array([t.kind == "lorry" for t in fr.truth], dtype=bool)
-                    for name, sel in (("lorry", lorry), ("car", ~lorry)):
-                        kinds[name][0] += int((found & req & sel).sum())
-                        kinds[name][1] += int((req & sel).sum())
+                    for tally, name, sel in (
+                            (bands, "h<8", heights < 8),
+                            (bands, "8<=h<16", (heights >= 8) & (heights < 16)),
+                            (bands, "h>=16", heights >= 16),
+                            (kinds, "lorry", lorry), (kinds, "car", ~lorry)):
+                        tally[name][0] += int((found & req & sel).sum())
+                        tally[name][1] += int((req & sel).sum())
                     hits = (matched >= 0) & counts
                     ids = np.array([fr.truth[j].vehicle_id if j >= 0 else "" for j in matched])
                     per_frame.append((emb[keep][hits], ids[hits]))
@@ -1106,8 +1116,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --reversed-cameras {args.reversed_cameras}: must be in 0.."
               f"{DataConfig.cameras_per_seed - 1}", file=sys.stderr)
         return 2
-    if not 0.0 <= args.heavy_share <= 0.5:
-        print(f"error: --heavy-share {args.heavy_share:g}: must be in 0..0.5", file=sys.stderr)
+    if (why := heavy_share_problem(args.heavy_share)) is not None:
+        print(f"error: {why}", file=sys.stderr)
         return 2
     for name in ("init", "score"):
         path = getattr(args, name)
