@@ -250,3 +250,107 @@ def test_the_help_of_train_site_and_site_folds_prints(capsys):
         assert done.value.code == 0
     out = capsys.readouterr().out
     assert "30 %" in out and "--no-boxes" in out and "--score-boxes" in out
+
+
+# -- rehearsal: rendered pairs mixed into the site's ---------------------------------------------
+
+TINY_RENDERED = dataclasses.replace(finetune.REHEARSAL, train_seeds=(1,), cameras_per_seed=3,
+                                    pairs_per_camera=2)
+
+
+@pytest.fixture(scope="module")
+def rendered_ds(tmp_path_factory) -> tuple[Dataset, Path]:
+    """Six rendered pairs (lorries; the site's camera and two turned round), cached where the
+    rehearsal tests look for them."""
+    from services.perception.train import load_or_render
+
+    cache = tmp_path_factory.mktemp("perception-data")
+    return load_or_render(TINY_RENDERED, cache, lambda msg: None), cache
+
+
+def test_a_subset_keeps_its_pairs_frames_and_labels(rendered_ds):
+    ds, _ = rendered_ds
+    assert len(ds.pairs) == 6
+    sub = ds.subset([4, 1])
+    assert len(sub.pairs) == 2 and len(sub.frames) == 4
+    for (a, b), (sa, sb) in zip(ds.pairs[[4, 1]], sub.pairs, strict=True):
+        for k, sk in ((a, sa), (b, sb)):
+            assert np.array_equal(np.asarray(ds.frames[k]), sub.frames[sk])
+            want, got = ds.labels_of(int(k)), sub.labels_of(int(sk))
+            assert len(want) > 0 and np.array_equal(want[:, 1:], got[:, 1:])
+            assert (got[:, 0] == sk).all()
+
+
+@needs_clip
+def test_concat_of_site_and_rendered_pairs_keeps_sizes_apart_and_ids_distinct(site_ds,
+                                                                              rendered_ds):
+    from services.perception.model import load_model
+    from services.perception.train import make_batch
+
+    rendered, _ = rendered_ds
+    both = Dataset.concat([site_ds, rendered])
+    n_site = len(site_ds.frames)
+    assert isinstance(both.frames, list)  # 640x480 and 640x360 frames side by side
+    assert both.frames[0].shape == (480, 640, 3) and both.frames[-1].shape == (360, 640, 3)
+    assert len(both.pairs) == len(site_ds.pairs) + len(rendered.pairs)
+    assert np.array_equal(both.pairs[len(site_ds.pairs):], rendered.pairs + n_site)
+    for k in (0, n_site - 1):
+        assert np.array_equal(both.labels_of(k), site_ds.labels_of(k))
+    for k in range(len(rendered.frames)):
+        got, want = both.labels_of(n_site + k), rendered.labels_of(k)
+        assert np.array_equal(got[:, 2:], want[:, 2:]) and (got[:, 0] == n_site + k).all()
+    site_ids = {int(v) for v in site_ds.labels[:, 1] if v >= 0}
+    moved = both.labels[both.labels[:, 0] >= n_site, 1]
+    assert site_ids and not site_ids & {int(v) for v in moved if v >= 0}
+    # a vehicle keeps one id across its pair's two frames
+    a, b = both.pairs[-1]
+    assert set(both.labels_of(int(a))[:, 1]) & set(both.labels_of(int(b))[:, 1])
+    # a batch of a site pair and a rendered pair, each cropped from its own frame
+    model = load_model(WEIGHTS_DIR / WEIGHTS_FILE)
+    batch = make_batch(both, np.array([0, len(both.pairs) - 1]), np.random.default_rng(0),
+                       finetune.FINETUNE, model.stride)
+    assert batch.images.shape == (4, 3, finetune.FINETUNE.crop_h_px,
+                                  finetune.FINETUNE.crop_w_px)
+    assert len(batch.centre_index) > 0
+
+
+def test_rehearsal_pairs_are_drawn_by_seed_and_bounded(rendered_ds):
+    from services.perception.train import rehearsal_dataset
+
+    ds, cache = rendered_ds
+    a = rehearsal_dataset(TINY_RENDERED, 3, 5, cache, lambda msg: None)
+    b = rehearsal_dataset(TINY_RENDERED, 3, 5, cache, lambda msg: None)
+    assert np.array_equal(a.labels, b.labels) and np.array_equal(a.frames, b.frames)
+    assert len(a.pairs) == 3 and len(a.frames) == 6
+    with pytest.raises(ValueError, match="7 rehearsal pairs asked for, the rendered data "
+                                         "have 6"):
+        rehearsal_dataset(TINY_RENDERED, 7, 5, cache, lambda msg: None)
+
+
+@needs_clip
+def test_site_command_mixes_in_rendered_pairs(tmp_path, rendered_ds, monkeypatch, capsys):
+    _, cache = rendered_ds
+    monkeypatch.setattr(finetune, "REHEARSAL", TINY_RENDERED)
+    monkeypatch.setattr(finetune, "DATA_CACHE", cache)
+    out = tmp_path / "site"
+    assert finetune.main(["--clip", str(CLIP), "--out", str(out), "--steps", "2",
+                          "--max-frames", "120", "--rehearse-pairs", "4"]) == 0
+    report = json.loads((out / "site.json").read_text())
+    r = report["rehearsal"]
+    assert r["pairs"] == 4 and r["site_pairs"] == report["dataset"]["pairs"]
+    assert r["data_config"]["heavy_share"] == TINY_RENDERED.heavy_share
+    assert r["data_key"] == TINY_RENDERED.key()
+    assert "from the cache" in capsys.readouterr().out  # the fixture's frames, not rendered
+    assert finetune.main(["--clip", str(CLIP), "--out", str(out), "--steps", "2",
+                          "--max-frames", "120", "--rehearse-pairs", "9"]) == 2
+    assert "9 rehearsal pairs asked for, the rendered data have 6" in capsys.readouterr().err
+
+
+def test_bad_rehearsal_options_are_exit_code_2_before_any_clip_is_read(tmp_path, capsys):
+    clip = tmp_path / "never_read.avi"
+    for opt, msg in ((["--rehearse-pairs", "-1"], "--rehearse-pairs must be >= 0"),
+                     (["--rehearse-heavy-share", "0.9"], "--rehearse-heavy-share"),
+                     (["--rehearse-reversed-cameras", "8"], "must be in 0..7")):
+        assert finetune.main(["--clip", str(clip), "--rehearse-pairs", "10", *opt]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and str(clip) not in err

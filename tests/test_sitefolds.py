@@ -132,6 +132,30 @@ def test_site_folds_names_a_bad_hand_box_file_before_any_fold_starts(tmp_path, c
     assert not out.exists()
 
 
+def test_site_folds_renders_the_rehearsal_data_once_and_checks_its_size_first(tmp_path,
+                                                                            monkeypatch,
+                                                                            capsys):
+    import dataclasses
+
+    clip = _cctv_clip()
+    # 3 cameras (one turned round), 1 pair each
+    tiny = dataclasses.replace(finetune.REHEARSAL, train_seeds=(2,), cameras_per_seed=3,
+                               pairs_per_camera=1)
+    monkeypatch.setattr(finetune, "REHEARSAL", tiny)
+    monkeypatch.setattr(sitefolds, "DATA_CACHE", tmp_path / "cache")
+    out = tmp_path / "folds"
+    assert sitefolds.main(["--clip", str(clip), "--out", str(out), "--rehearse-pairs",
+                           "4"]) == 2
+    captured = capsys.readouterr()
+    assert "--rehearse-pairs 4: the rendered data have 3 pairs" in captured.err
+    assert "rendering training data" in captured.out
+    assert (tmp_path / "cache" / tiny.key() / "labels.npz").is_file()  # for the folds to read
+    assert not out.exists()  # no fold was started
+    assert sitefolds.main(["--clip", str(clip), "--out", str(out), "--rehearse-pairs", "-2"]) \
+        == 2
+    assert "--rehearse-pairs must be >= 0" in capsys.readouterr().err
+
+
 def _cctv_clip():
     """The shared CCTV clip, or the test is skipped."""
     from pathlib import Path

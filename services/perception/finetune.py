@@ -4,7 +4,8 @@
         [--steps N] [--minutes M] [--seed S] [--heldout FIRST:LAST] [--buffer-frames B]
         [--unsure] [--max-size-ratio R] [--carry-frames C] [--max-gap-frames G]
         [--carry-perspective] [--boxes FILE] [--boxes-repeat R] [--mask X1,Y1,X2,Y2]
-        [--fps F] [--max-frames N]
+        [--fps F] [--max-frames N] [--rehearse-pairs N [--rehearse-heavy-share S]
+        [--rehearse-reversed-cameras R]]
 
 The clip is split in time: a held-out part (--heldout FIRST:LAST, by default the last
 1 - TRAIN_SHARE of the frames) and, --buffer-frames on either side of it, a gap; the rest is
@@ -19,7 +20,10 @@ blob's label becomes 'don't care' and the carried boxes are the labels (off by d
 and 50 were measured, docs/PERCEPTION.md). With --boxes FILE (services/perception/handboxes.py),
 frames boxed by hand replace the pseudo-labels where they lie in the training part (each paired
 with itself --boxes-repeat times) and are the ground truth the detector is scored against where
-they lie in the held-out part. On the held-out frames, before and after fine-tuning, are
+they lie in the held-out part. With --rehearse-pairs N, N pairs of rendered training data
+(train.py's; by default with lorries and cameras facing the traffic, REHEARSAL) are mixed into
+the pairs trained on, so that the fine-tune keeps what they teach and the site's video cannot
+(rehearsal). On the held-out frames, before and after fine-tuning, are
 reported:
 
 * the detector's precision and recall at IoU 0.5 against the pseudo-labels of those frames.
@@ -66,11 +70,15 @@ from services.perception.model import (
     save_model,
 )
 from services.perception.train import (
+    DATA_CACHE,
     ROOT,
+    DataConfig,
     Dataset,
     TrainConfig,
+    heavy_share_problem,
     match_detections,
     pseudo_label_table,
+    rehearsal_dataset,
     to_detector_px,
     train,
     upscale_frame,
@@ -93,6 +101,11 @@ MIN_FRAMES = 100  # the background model's warm-up and a few tracks on either si
 # A hand-boxed frame is paired with itself this many times among the ~1 pseudo-labelled pair
 # per 2 frames of the training part (train.Dataset.from_pseudo_labels).
 HAND_REPEAT = 4
+# Rehearsal (--rehearse-pairs N): N pairs of this rendered training data (lorries among the
+# mainline vehicles, two of each seed's cameras facing the traffic) mixed into the fine-tune's
+# pairs, so that it keeps what rendered frames teach and the site's video cannot (the CCTV clip
+# has one lorry).
+REHEARSAL = DataConfig(heavy_share=0.12, reversed_cameras=2)
 
 
 class ClipError(Exception):
@@ -364,7 +377,30 @@ def build_parser() -> argparse.ArgumentParser:
                          f"{HAND_REPEAT})")
     ap.add_argument("--max-frames", type=int, default=None,
                     help="use only the first N frames of the clip (quick checks)")
+    ap.add_argument("--rehearse-pairs", type=int, default=0, metavar="N",
+                    help="mix N rendered training pairs (drawn by --seed) into the site's "
+                         "pairs, so the fine-tune keeps what they teach (default 0: none)")
+    ap.add_argument("--rehearse-heavy-share", type=float, default=REHEARSAL.heavy_share,
+                    metavar="S", help="lorries' share of the mainline in those rendered "
+                    f"pairs (default {REHEARSAL.heavy_share:g})")
+    ap.add_argument("--rehearse-reversed-cameras", type=int,
+                    default=REHEARSAL.reversed_cameras, metavar="R",
+                    help="of each seed's rendered cameras, this many face the traffic "
+                         f"(default {REHEARSAL.reversed_cameras})")
     return ap
+
+
+def rehearsal_config(args: argparse.Namespace) -> DataConfig:
+    """The rendered data the --rehearse-* options name; ValueError if they are out of range."""
+    if args.rehearse_pairs < 0:
+        raise ValueError("--rehearse-pairs must be >= 0")
+    if (why := heavy_share_problem(args.rehearse_heavy_share)) is not None:
+        raise ValueError(f"--rehearse-heavy-share: {why}")
+    if not 0 <= args.rehearse_reversed_cameras < REHEARSAL.cameras_per_seed:
+        raise ValueError(f"--rehearse-reversed-cameras {args.rehearse_reversed_cameras}: must "
+                         f"be in 0..{REHEARSAL.cameras_per_seed - 1}")
+    return dataclasses.replace(REHEARSAL, heavy_share=args.rehearse_heavy_share,
+                               reversed_cameras=args.rehearse_reversed_cameras)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -383,6 +419,10 @@ def main(argv: list[str] | None = None) -> int:
         return _error("--boxes and --no-boxes exclude each other")
     if args.boxes is not None and not args.boxes.is_file():
         return _error(f"{args.boxes}: no such hand-box file")
+    try:
+        rehearse = rehearsal_config(args)
+    except ValueError as err:
+        return _error(str(err))
     clip: Path = args.clip
     if not clip.is_file():
         return _error(f"{clip}: no such clip")
@@ -463,6 +503,18 @@ def main(argv: list[str] | None = None) -> int:
         f"{len(ds.labels) - n_pos} don't-care; {time.perf_counter() - t_start:.0f} s")
     if len(ds.pairs) == 0 or n_pos == 0:
         return _error(f"{clip}: no pseudo-labels in the training part (no moving vehicles?)")
+    site_pairs = len(ds.pairs)
+    train_ds = ds
+    if args.rehearse_pairs:
+        try:
+            mixed = rehearsal_dataset(rehearse, args.rehearse_pairs, args.seed, DATA_CACHE, log)
+        except ValueError as err:
+            return _error(str(err))
+        train_ds = Dataset.concat([ds, mixed])
+        log(f"rehearsal: {len(mixed.pairs)} rendered pairs (lorries "
+            f"{rehearse.heavy_share:.0%}, {rehearse.reversed_cameras} cameras per seed facing "
+            f"the traffic) mixed into the {site_pairs} site pairs: "
+            f"{len(mixed.pairs) / len(train_ds.pairs):.0%} of the pairs")
     ref_counts = _reference_counts(reference, h0, h1 + 1)
 
     log("scoring the initial weights on the held-out part")
@@ -472,7 +524,7 @@ def main(argv: list[str] | None = None) -> int:
     tcfg = dataclasses.replace(FINETUNE, steps=args.steps, seed=args.seed)
     log(f"fine-tuning {tcfg.steps} steps of {tcfg.pairs_per_batch} frame pairs from {init} "
         f"(lr {tcfg.lr:g}), at most {args.minutes:g} min, {tcfg.threads} thread")
-    res = train(ds, tcfg, init_cfg, max_seconds=args.minutes * 60.0, log=log, init=init)
+    res = train(train_ds, tcfg, init_cfg, max_seconds=args.minutes * 60.0, log=log, init=init)
     log(f"trained {res.steps_done} steps in {res.seconds:.0f} s"
         + (" (stopped by --minutes)" if res.capped else ""))
     out.mkdir(parents=True, exist_ok=True)
@@ -511,6 +563,9 @@ def main(argv: list[str] | None = None) -> int:
         "dataset": {"frames": len(ds.frames), "pairs": len(ds.pairs), "boxes": n_pos,
                     "dont_care": len(ds.labels) - n_pos,
                     "frame_hw": list(ds.frames.shape[1:3])},
+        "rehearsal": None if not args.rehearse_pairs else {
+            "pairs": args.rehearse_pairs, "site_pairs": site_pairs,
+            "data_config": dataclasses.asdict(rehearse), "data_key": rehearse.key()},
         "train_config": dataclasses.asdict(tcfg),
         "steps_done": res.steps_done, "capped_by_minutes": res.capped,
         "train_s": round(res.seconds, 1),

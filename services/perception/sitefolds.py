@@ -42,7 +42,7 @@ from services.perception import crossings as xing
 from services.perception.footage import CLIPS, run_clip
 from services.perception.handboxes import HandBoxError, load_hand_boxes
 from services.perception.model import SCORE_THRESHOLD, WEIGHTS_DIR, WEIGHTS_FILE
-from services.perception.train import ROOT
+from services.perception.train import DATA_CACHE, ROOT, load_or_render
 
 __all__ = ["add_scores", "fold_windows", "main", "reusable"]
 
@@ -193,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         clip_hand_boxes,
         hand_box_scores,
         read_clip,
+        rehearsal_config,
         training_segments,
     )
 
@@ -201,6 +202,11 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit:
         print(f"error: {' '.join(extra)}: not options of `rampguide train site`",
               file=sys.stderr)
+        return 2
+    try:
+        rehearse = rehearsal_config(passed)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
         return 2
     for flag in ("--heldout", "--buffer-frames", "--out", "--steps", "--minutes", "--seed",
                  "--init", "--max-frames"):
@@ -249,6 +255,15 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if passed.rehearse_pairs:
+        # rendered (and cached) once here, so that folds fine-tuned at once do not each render
+        # it and write the same cache
+        rendered = load_or_render(rehearse, DATA_CACHE, lambda msg: print(msg, flush=True))
+        if passed.rehearse_pairs > len(rendered.pairs):
+            print(f"error: --rehearse-pairs {passed.rehearse_pairs}: the rendered data have "
+                  f"{len(rendered.pairs)} pairs", file=sys.stderr)
+            return 2
+        del rendered
     init: Path = args.init.resolve()
     out: Path = (args.out or ROOT / "out" / "perception-site" / f"{clip.stem}-folds").resolve()
     out.mkdir(parents=True, exist_ok=True)

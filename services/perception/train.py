@@ -70,9 +70,11 @@ __all__ = [
     "Dataset",
     "TrainConfig",
     "evaluate",
+    "load_or_render",
     "main",
     "match_detections",
     "pseudo_label_table",
+    "rehearsal_dataset",
     "render_dataset",
     "to_detector_px",
     "train",
@@ -177,11 +179,12 @@ class TrainConfig:
 
 @dataclasses.dataclass
 class Dataset:
-    """Frames (N, H, W, 3) uint8 BGR, labels (M, 8) float64 in LABEL_COLUMNS order (boxes in
-    pixels, camera.py convention; ids unique over the dataset) and pairs (P, 2) of frame
-    indices showing the same traffic a few frames apart."""
+    """Frames (N, H, W, 3) uint8 BGR (or a list of N frames of differing sizes, concat),
+    labels (M, 8) float64 in LABEL_COLUMNS order (boxes in pixels, camera.py convention; ids
+    unique over the dataset) and pairs (P, 2) of frame indices showing the same traffic a few
+    frames apart."""
 
-    frames: np.ndarray
+    frames: np.ndarray | list[np.ndarray]
     labels: np.ndarray
     pairs: np.ndarray
 
@@ -295,6 +298,46 @@ class Dataset:
         return cls(stacked, np.asarray(rows, dtype=np.float64).reshape(-1, 8),
                    np.asarray([[where[a], where[b]] for a, b in pairs_src],
                               dtype=np.int64).reshape(-1, 2))
+
+    def subset(self, pair_indices: Sequence[int]) -> Dataset:
+        """The given pairs alone, with their frames (copied into memory) and labels."""
+        chosen = self.pairs[np.asarray(pair_indices, dtype=np.int64).reshape(-1)]
+        used = np.unique(chosen)
+        where = np.full(len(self.frames), -1, dtype=np.int64)
+        where[used] = np.arange(len(used))
+        rows = [self.labels_of(int(k)) for k in used]
+        labels = np.vstack(rows) if rows else np.zeros((0, 8))
+        labels = labels.copy()
+        labels[:, 0] = where[labels[:, 0].astype(np.int64)]
+        frames = np.stack([np.asarray(self.frames[int(k)]) for k in used]) if len(used) else \
+            np.zeros((0, *np.asarray(self.frames[0]).shape), np.uint8)
+        return Dataset(frames, labels, where[chosen])
+
+    @classmethod
+    def concat(cls, parts: Sequence[Dataset]) -> Dataset:
+        """The parts' pairs, frames and labels in one dataset. Its frames are a list when the
+        parts' frame sizes differ (make_batch crops each frame on its own, so a site's frames
+        and rendered ones can be trained on together). Each part's vehicle ids are moved past
+        the previous parts' ('don't care' rows, id -1, stay -1), so that no two parts name a
+        vehicle alike."""
+        frames: list[np.ndarray] = []
+        labels, pairs = [], []
+        next_id = 0.0
+        for part in parts:
+            lab = part.labels.copy()
+            lab[:, 0] += len(frames)
+            named = lab[:, 1] >= 0
+            if named.any():
+                lab[named, 1] += next_id
+                next_id = float(lab[named, 1].max()) + 1.0
+            pairs.append(part.pairs + len(frames))
+            labels.append(lab)
+            frames.extend(np.asarray(f) for f in part.frames)
+        shapes = {f.shape for f in frames}
+        stacked: np.ndarray | list[np.ndarray] = np.stack(frames) if len(shapes) == 1 \
+            else frames
+        return cls(stacked, np.vstack(labels) if labels else np.zeros((0, 8)),
+                   np.vstack(pairs).astype(np.int64) if pairs else np.zeros((0, 2), np.int64))
 
     def save(self, folder: Path) -> None:
         folder.mkdir(parents=True, exist_ok=True)
@@ -1058,6 +1101,19 @@ def load_or_render(dcfg: DataConfig, cache: Path | None, log: Callable[[str], No
         (folder / "data_config.json").write_text(json.dumps(dataclasses.asdict(dcfg), indent=1))
         log(f"cached in {folder}")
     return ds
+
+
+def rehearsal_dataset(dcfg: DataConfig, n_pairs: int, seed: int, cache: Path | None,
+                      log: Callable[[str], None]) -> Dataset:
+    """n_pairs of dcfg's rendered training pairs (from the cache, else rendered and cached),
+    drawn at random by seed: to mix into a site fine-tune's batches, so that the fine-tune
+    keeps what the rendered data taught (rehearsal; services/perception/finetune.py)."""
+    ds = load_or_render(dcfg, cache, log)
+    if not 0 < n_pairs <= len(ds.pairs):
+        raise ValueError(f"{n_pairs} rehearsal pairs asked for, the rendered data have "
+                         f"{len(ds.pairs)}")
+    rng = np.random.default_rng([seed, 7002])
+    return ds.subset(np.sort(rng.choice(len(ds.pairs), n_pairs, replace=False)))
 
 
 def _log_scores(log: Callable[[str], None], dcfg: DataConfig, scores: Mapping[str, Any]
