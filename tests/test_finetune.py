@@ -283,7 +283,8 @@ def test_a_subset_keeps_its_pairs_frames_and_labels(rendered_ds):
 
 @needs_clip
 def test_concat_of_site_and_rendered_pairs_keeps_sizes_apart_and_ids_distinct(site_ds,
-                                                                              rendered_ds):
+                                                                              rendered_ds,
+                                                                              tmp_path):
     from services.perception.model import load_model
     from services.perception.train import make_batch
 
@@ -292,6 +293,8 @@ def test_concat_of_site_and_rendered_pairs_keeps_sizes_apart_and_ids_distinct(si
     n_site = len(site_ds.frames)
     assert isinstance(both.frames, list)  # 640x480 and 640x360 frames side by side
     assert both.frames[0].shape == (480, 640, 3) and both.frames[-1].shape == (360, 640, 3)
+    with pytest.raises(ValueError, match="differing sizes"):
+        both.save(tmp_path / "mixed")
     assert len(both.pairs) == len(site_ds.pairs) + len(rendered.pairs)
     assert np.array_equal(both.pairs[len(site_ds.pairs):], rendered.pairs + n_site)
     for k in (0, n_site - 1):
@@ -305,6 +308,14 @@ def test_concat_of_site_and_rendered_pairs_keeps_sizes_apart_and_ids_distinct(si
     # a vehicle keeps one id across its pair's two frames
     a, b = both.pairs[-1]
     assert set(both.labels_of(int(a))[:, 1]) & set(both.labels_of(int(b))[:, 1])
+    # ids move past the previous parts' largest by exactly that; 'don't care' (-1) stays
+    tiny = Dataset(np.zeros((2, 48, 64, 3), np.uint8),
+                   np.array([[0, -1, 1, 1, 9, 9, 0, 1], [1, 7, 2, 2, 8, 8, 1, 1]], float),
+                   np.array([[0, 1]]))
+    mixed = Dataset.concat([tiny, rendered])
+    assert mixed.labels_of(0)[:, 1].tolist() == [-1.0] and mixed.labels_of(1)[0, 1] == 7
+    assert np.array_equal(mixed.labels[mixed.labels[:, 0] >= 2, 1],
+                          rendered.labels[:, 1] + 8)
     # a batch of a site pair and a rendered pair, each cropped from its own frame
     model = load_model(WEIGHTS_DIR / WEIGHTS_FILE)
     batch = make_batch(both, np.array([0, len(both.pairs) - 1]), np.random.default_rng(0),
@@ -322,6 +333,12 @@ def test_rehearsal_pairs_are_drawn_by_seed_and_bounded(rendered_ds):
     b = rehearsal_dataset(TINY_RENDERED, 3, 5, cache, lambda msg: None)
     assert np.array_equal(a.labels, b.labels) and np.array_equal(a.frames, b.frames)
     assert len(a.pairs) == 3 and len(a.frames) == 6
+    # the drawn pairs' frames are the rendered ones, and another seed draws other pairs
+    for f in a.frames:
+        assert any(np.array_equal(f, g) for g in ds.frames)
+    draws = [rehearsal_dataset(TINY_RENDERED, 3, s, cache, lambda msg: None).frames
+             for s in (6, 7, 8)]
+    assert any(not np.array_equal(a.frames, d) for d in draws)
     with pytest.raises(ValueError, match="7 rehearsal pairs asked for, the rendered data "
                                          "have 6"):
         rehearsal_dataset(TINY_RENDERED, 7, 5, cache, lambda msg: None)
@@ -334,8 +351,11 @@ def test_site_command_mixes_in_rendered_pairs(tmp_path, rendered_ds, monkeypatch
     monkeypatch.setattr(finetune, "DATA_CACHE", cache)
     out = tmp_path / "site"
     assert finetune.main(["--clip", str(CLIP), "--out", str(out), "--steps", "2",
-                          "--max-frames", "120", "--rehearse-pairs", "4"]) == 0
+                          "--max-frames", "120", "--rehearse-pairs", "4",
+                          "--crop", "384x320", "--scale-range", "0.5:2"]) == 0
     report = json.loads((out / "site.json").read_text())
+    t = report["train_config"]
+    assert (t["crop_w_px"], t["crop_h_px"], t["scale_range"]) == (384, 320, [0.5, 2.0])
     r = report["rehearsal"]
     assert r["pairs"] == 4 and r["site_pairs"] == report["dataset"]["pairs"]
     assert r["data_config"]["heavy_share"] == TINY_RENDERED.heavy_share
@@ -349,8 +369,24 @@ def test_site_command_mixes_in_rendered_pairs(tmp_path, rendered_ds, monkeypatch
 def test_bad_rehearsal_options_are_exit_code_2_before_any_clip_is_read(tmp_path, capsys):
     clip = tmp_path / "never_read.avi"
     for opt, msg in ((["--rehearse-pairs", "-1"], "--rehearse-pairs must be >= 0"),
-                     (["--rehearse-heavy-share", "0.9"], "--rehearse-heavy-share"),
+                     (["--rehearse-heavy-share", "0.9"], "--rehearse-heavy-share 0.9: must "
+                                                         "be in 0..0.5"),
                      (["--rehearse-reversed-cameras", "8"], "must be in 0..7")):
         assert finetune.main(["--clip", str(clip), "--rehearse-pairs", "10", *opt]) == 2
         err = capsys.readouterr().err
         assert msg in err and str(clip) not in err
+
+
+def test_bad_crop_or_zoom_is_an_error_naming_the_option(tmp_path, capsys):
+    clip = tmp_path / "never_read.avi"
+    for opt, msg in ((["--crop", "384x200"], "multiples of 16"),
+                     (["--crop", "99984x320"], "at most 1280"),
+                     (["--crop", "big"], "expected WxH"),
+                     (["--scale-range", "2:1"], "need 0.1 <= LO <= HI <= 10"),
+                     (["--scale-range", "0:1"], "need 0.1 <= LO <= HI <= 10"),
+                     (["--scale-range", "1:inf"], "need 0.1 <= LO <= HI <= 10")):
+        with pytest.raises(SystemExit) as done:
+            finetune.main(["--clip", str(clip), *opt])
+        assert done.value.code == 2
+        err = capsys.readouterr().err
+        assert opt[0] in err and msg in err

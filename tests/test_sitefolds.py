@@ -138,7 +138,7 @@ def test_site_folds_renders_the_rehearsal_data_once_and_checks_its_size_first(tm
     import dataclasses
 
     clip = _cctv_clip()
-    # 3 cameras (one turned round), 1 pair each
+    # 3 cameras (the site's and two turned round), 1 pair each
     tiny = dataclasses.replace(finetune.REHEARSAL, train_seeds=(2,), cameras_per_seed=3,
                                pairs_per_camera=1)
     monkeypatch.setattr(finetune, "REHEARSAL", tiny)

@@ -5,7 +5,7 @@
         [--unsure] [--max-size-ratio R] [--carry-frames C] [--max-gap-frames G]
         [--carry-perspective] [--boxes FILE] [--boxes-repeat R] [--mask X1,Y1,X2,Y2]
         [--fps F] [--max-frames N] [--rehearse-pairs N [--rehearse-heavy-share S]
-        [--rehearse-reversed-cameras R]]
+        [--rehearse-reversed-cameras R]] [--crop WxH] [--scale-range LO:HI]
 
 The clip is split in time: a held-out part (--heldout FIRST:LAST, by default the last
 1 - TRAIN_SHARE of the frames) and, --buffer-frames on either side of it, a gap; the rest is
@@ -61,6 +61,7 @@ from services.perception.footage import CLIPS, MIN_CROSSING_FRAMES, TRAIN_WIDTH_
 from services.perception.handboxes import HandBoxError, HandBoxes, load_hand_boxes
 from services.perception.model import (
     SCORE_THRESHOLD,
+    SIZE_MULTIPLE_PX,
     TORCHSCRIPT_FILE,
     WEIGHTS_DIR,
     WEIGHTS_FILE,
@@ -106,6 +107,8 @@ HAND_REPEAT = 4
 # pairs, so that it keeps what rendered frames teach and the site's video cannot (the CCTV clip
 # has one lorry).
 REHEARSAL = DataConfig(heavy_share=0.12, reversed_cameras=2)
+MAX_CROP_PX = 1280            # --crop: twice the upscaled frame's width
+MIN_ZOOM, MAX_ZOOM = 0.1, 10.0  # --scale-range
 
 
 class ClipError(Exception):
@@ -312,6 +315,29 @@ def clip_hand_boxes(clip_name: str) -> Path | None:
     return path if path.is_file() else None
 
 
+def _crop_arg(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected WxH (pixels)") from err
+    if not (SIZE_MULTIPLE_PX <= w <= MAX_CROP_PX and SIZE_MULTIPLE_PX <= h <= MAX_CROP_PX) \
+            or w % SIZE_MULTIPLE_PX or h % SIZE_MULTIPLE_PX:
+        raise argparse.ArgumentTypeError(f"{text!r}: width and height must be multiples of "
+                                         f"{SIZE_MULTIPLE_PX} px, at most {MAX_CROP_PX}")
+    return w, h
+
+
+def _scale_arg(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(":"))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected LO:HI") from err
+    if not MIN_ZOOM <= lo <= hi <= MAX_ZOOM:
+        raise argparse.ArgumentTypeError(f"{text!r}: need {MIN_ZOOM:g} <= LO <= HI <= "
+                                         f"{MAX_ZOOM:g}")
+    return lo, hi
+
+
 def _mask_arg(text: str) -> tuple[int, int, int, int]:
     try:
         x1, y1, x2, y2 = (int(v) for v in text.split(","))
@@ -377,6 +403,14 @@ def build_parser() -> argparse.ArgumentParser:
                          f"{HAND_REPEAT})")
     ap.add_argument("--max-frames", type=int, default=None,
                     help="use only the first N frames of the clip (quick checks)")
+    ap.add_argument("--crop", type=_crop_arg, default=(FINETUNE.crop_w_px, FINETUNE.crop_h_px),
+                    metavar="WxH", help="training crop, pixels of the upscaled frame "
+                    f"(default {FINETUNE.crop_w_px}x{FINETUNE.crop_h_px}; a vehicle taller "
+                    "than the crop is seldom a whole positive)")
+    ap.add_argument("--scale-range", type=_scale_arg, default=FINETUNE.scale_range,
+                    metavar="LO:HI", help="zoom of half the crops, drawn log-uniform in this "
+                    "range (default {:g}:{:g}; below 1 the crop shows more of the frame)"
+                    .format(*FINETUNE.scale_range))
     ap.add_argument("--rehearse-pairs", type=int, default=0, metavar="N",
                     help="mix N rendered training pairs (drawn by --seed) into the site's "
                          "pairs, so the fine-tune keeps what they teach (default 0: none)")
@@ -394,8 +428,9 @@ def rehearsal_config(args: argparse.Namespace) -> DataConfig:
     """The rendered data the --rehearse-* options name; ValueError if they are out of range."""
     if args.rehearse_pairs < 0:
         raise ValueError("--rehearse-pairs must be >= 0")
-    if (why := heavy_share_problem(args.rehearse_heavy_share)) is not None:
-        raise ValueError(f"--rehearse-heavy-share: {why}")
+    if (why := heavy_share_problem(args.rehearse_heavy_share,
+                                   "--rehearse-heavy-share")) is not None:
+        raise ValueError(why)
     if not 0 <= args.rehearse_reversed_cameras < REHEARSAL.cameras_per_seed:
         raise ValueError(f"--rehearse-reversed-cameras {args.rehearse_reversed_cameras}: must "
                          f"be in 0..{REHEARSAL.cameras_per_seed - 1}")
@@ -444,6 +479,12 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(FINETUNE.threads)
     t_start = time.perf_counter()
+    mixed: Dataset | None = None
+    if args.rehearse_pairs:  # before the clip's minutes of work: its size is checked here
+        try:
+            mixed = rehearsal_dataset(rehearse, args.rehearse_pairs, args.seed, DATA_CACHE, log)
+        except ValueError as err:
+            return _error(str(err))
     try:
         frames, fps = read_clip(clip, fps, args.max_frames)
     except ClipError as err:
@@ -505,11 +546,7 @@ def main(argv: list[str] | None = None) -> int:
         return _error(f"{clip}: no pseudo-labels in the training part (no moving vehicles?)")
     site_pairs = len(ds.pairs)
     train_ds = ds
-    if args.rehearse_pairs:
-        try:
-            mixed = rehearsal_dataset(rehearse, args.rehearse_pairs, args.seed, DATA_CACHE, log)
-        except ValueError as err:
-            return _error(str(err))
+    if mixed is not None:
         train_ds = Dataset.concat([ds, mixed])
         log(f"rehearsal: {len(mixed.pairs)} rendered pairs (lorries "
             f"{rehearse.heavy_share:.0%}, {rehearse.reversed_cameras} cameras per seed facing "
@@ -521,9 +558,13 @@ def main(argv: list[str] | None = None) -> int:
     before = heldout_scores(init, frames, reference, h0, fps, h1)
     if hand_heldout:
         before["hand_boxes"] = hand_box_scores(init, frames, hand, hand_heldout)
-    tcfg = dataclasses.replace(FINETUNE, steps=args.steps, seed=args.seed)
+    tcfg = dataclasses.replace(FINETUNE, steps=args.steps, seed=args.seed,
+                               crop_w_px=args.crop[0], crop_h_px=args.crop[1],
+                               scale_range=args.scale_range)
     log(f"fine-tuning {tcfg.steps} steps of {tcfg.pairs_per_batch} frame pairs from {init} "
-        f"(lr {tcfg.lr:g}), at most {args.minutes:g} min, {tcfg.threads} thread")
+        f"({tcfg.crop_w_px}x{tcfg.crop_h_px} crops, zoom {tcfg.scale_range[0]:g}-"
+        f"{tcfg.scale_range[1]:g}; lr {tcfg.lr:g}), at most {args.minutes:g} min, "
+        f"{tcfg.threads} thread")
     res = train(train_ds, tcfg, init_cfg, max_seconds=args.minutes * 60.0, log=log, init=init)
     log(f"trained {res.steps_done} steps in {res.seconds:.0f} s"
         + (" (stopped by --minutes)" if res.capped else ""))

@@ -200,8 +200,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         passed = build_parser().parse_args(["--clip", str(clip), *extra])
     except SystemExit:
-        print(f"error: {' '.join(extra)}: not options of `rampguide train site`",
-              file=sys.stderr)
+        # argparse has named the option; this says where it was going
+        print(f"error: {' '.join(extra)}: not options of `rampguide train site` or not valid "
+              "there (above)", file=sys.stderr)
         return 2
     try:
         rehearse = rehearsal_config(passed)

@@ -315,11 +315,11 @@ class Dataset:
 
     @classmethod
     def concat(cls, parts: Sequence[Dataset]) -> Dataset:
-        """The parts' pairs, frames and labels in one dataset. Its frames are a list when the
-        parts' frame sizes differ (make_batch crops each frame on its own, so a site's frames
-        and rendered ones can be trained on together). Each part's vehicle ids are moved past
-        the previous parts' ('don't care' rows, id -1, stay -1), so that no two parts name a
-        vehicle alike."""
+        """The parts' pairs, frames and labels in one dataset, for training. Its frames are a
+        list (not copied; make_batch crops each frame on its own, so frames of differing
+        sizes, a site's and rendered ones, can be trained on together). Each part's vehicle ids
+        are moved past the previous parts' ('don't care' rows, id -1, stay -1), so that no two
+        parts name a vehicle alike."""
         frames: list[np.ndarray] = []
         labels, pairs = [], []
         next_id = 0.0
@@ -333,15 +333,15 @@ class Dataset:
             pairs.append(part.pairs + len(frames))
             labels.append(lab)
             frames.extend(np.asarray(f) for f in part.frames)
-        shapes = {f.shape for f in frames}
-        stacked: np.ndarray | list[np.ndarray] = np.stack(frames) if len(shapes) == 1 \
-            else frames
-        return cls(stacked, np.vstack(labels) if labels else np.zeros((0, 8)),
+        return cls(frames, np.vstack(labels) if labels else np.zeros((0, 8)),
                    np.vstack(pairs).astype(np.int64) if pairs else np.zeros((0, 2), np.int64))
 
     def save(self, folder: Path) -> None:
+        if isinstance(self.frames, list) and len({f.shape for f in self.frames}) > 1:
+            raise ValueError("frames of differing sizes (Dataset.concat) cannot be saved as "
+                             "one array")
         folder.mkdir(parents=True, exist_ok=True)
-        np.save(folder / "frames.npy", self.frames)
+        np.save(folder / "frames.npy", np.asarray(self.frames))
         np.savez(folder / "labels.npz", labels=self.labels, pairs=self.pairs)
 
     @classmethod
@@ -414,15 +414,15 @@ def jitter_camera(base: Any, rng: np.random.Generator) -> Any:
         focal_px=base.focal_px * float(rng.uniform(0.85, 1.2)))
 
 
-def heavy_share_problem(share: float) -> str | None:
-    """Why a --heavy-share value is refused (outside the range of the config key
+def heavy_share_problem(share: float, option: str = "--heavy-share") -> str | None:
+    """Why a lorry share given as option is refused (outside the range of the config key
     sim.heavy.share), or None."""
     from rampguide import config
 
     key = config.param_keys()["sim.heavy.share"]
     if key.lo <= share <= key.hi:
         return None
-    return f"--heavy-share {share:g}: must be in {key.lo:g}..{key.hi:g}"
+    return f"{option} {share:g}: must be in {key.lo:g}..{key.hi:g}"
 
 
 # A turned-round camera stands this much further down the road and looks back up it.
