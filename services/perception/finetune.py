@@ -80,6 +80,7 @@ from services.perception.train import (
     match_detections,
     pseudo_label_table,
     rehearsal_dataset,
+    reversed_cameras_problem,
     to_detector_px,
     train,
     upscale_frame,
@@ -431,9 +432,10 @@ def rehearsal_config(args: argparse.Namespace) -> DataConfig:
     if (why := heavy_share_problem(args.rehearse_heavy_share,
                                    "--rehearse-heavy-share")) is not None:
         raise ValueError(why)
-    if not 0 <= args.rehearse_reversed_cameras < REHEARSAL.cameras_per_seed:
-        raise ValueError(f"--rehearse-reversed-cameras {args.rehearse_reversed_cameras}: must "
-                         f"be in 0..{REHEARSAL.cameras_per_seed - 1}")
+    if (why := reversed_cameras_problem(args.rehearse_reversed_cameras,
+                                        REHEARSAL.cameras_per_seed,
+                                        "--rehearse-reversed-cameras")) is not None:
+        raise ValueError(why)
     return dataclasses.replace(REHEARSAL, heavy_share=args.rehearse_heavy_share,
                                reversed_cameras=args.rehearse_reversed_cameras)
 
@@ -544,13 +546,12 @@ def main(argv: list[str] | None = None) -> int:
         f"{len(ds.labels) - n_pos} don't-care; {time.perf_counter() - t_start:.0f} s")
     if len(ds.pairs) == 0 or n_pos == 0:
         return _error(f"{clip}: no pseudo-labels in the training part (no moving vehicles?)")
-    site_pairs = len(ds.pairs)
     train_ds = ds
     if mixed is not None:
         train_ds = Dataset.concat([ds, mixed])
         log(f"rehearsal: {len(mixed.pairs)} rendered pairs (lorries "
             f"{rehearse.heavy_share:.0%}, {rehearse.reversed_cameras} cameras per seed facing "
-            f"the traffic) mixed into the {site_pairs} site pairs: "
+            f"the traffic) mixed into the {len(ds.pairs)} site pairs: "
             f"{len(mixed.pairs) / len(train_ds.pairs):.0%} of the pairs")
     ref_counts = _reference_counts(reference, h0, h1 + 1)
 
@@ -604,8 +605,8 @@ def main(argv: list[str] | None = None) -> int:
         "dataset": {"frames": len(ds.frames), "pairs": len(ds.pairs), "boxes": n_pos,
                     "dont_care": len(ds.labels) - n_pos,
                     "frame_hw": list(ds.frames.shape[1:3])},
-        "rehearsal": None if not args.rehearse_pairs else {
-            "pairs": args.rehearse_pairs, "site_pairs": site_pairs,
+        "rehearsal": None if mixed is None else {
+            "pairs": len(mixed.pairs), "site_pairs": len(ds.pairs),
             "data_config": dataclasses.asdict(rehearse), "data_key": rehearse.key()},
         "train_config": dataclasses.asdict(tcfg),
         "steps_done": res.steps_done, "capped_by_minutes": res.capped,

@@ -306,8 +306,7 @@ class Dataset:
         where = np.full(len(self.frames), -1, dtype=np.int64)
         where[used] = np.arange(len(used))
         rows = [self.labels_of(int(k)) for k in used]
-        labels = np.vstack(rows) if rows else np.zeros((0, 8))
-        labels = labels.copy()
+        labels = np.vstack(rows) if rows else np.zeros((0, 8))  # a copy
         labels[:, 0] = where[labels[:, 0].astype(np.int64)]
         frames = np.stack([np.asarray(self.frames[int(k)]) for k in used]) if len(used) else \
             np.zeros((0, *np.asarray(self.frames[0]).shape), np.uint8)
@@ -423,6 +422,15 @@ def heavy_share_problem(share: float, option: str = "--heavy-share") -> str | No
     if key.lo <= share <= key.hi:
         return None
     return f"{option} {share:g}: must be in {key.lo:g}..{key.hi:g}"
+
+
+def reversed_cameras_problem(n: int, cameras: int = DataConfig.cameras_per_seed,
+                             option: str = "--reversed-cameras") -> str | None:
+    """Why a count of turned-round cameras, of a seed's cameras, given as option is refused
+    (a seed's first camera, the site's own, is never turned), or None."""
+    if 0 <= n < cameras:
+        return None
+    return f"{option} {n}: must be in 0..{cameras - 1}"
 
 
 # A turned-round camera stands this much further down the road and looks back up it.
@@ -1168,13 +1176,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is None and args.score is None:
         print("error: --out FOLDER is needed (or --score WEIGHTS)", file=sys.stderr)
         return 2
-    if not 0 <= args.reversed_cameras < DataConfig.cameras_per_seed:
-        print(f"error: --reversed-cameras {args.reversed_cameras}: must be in 0.."
-              f"{DataConfig.cameras_per_seed - 1}", file=sys.stderr)
-        return 2
-    if (why := heavy_share_problem(args.heavy_share)) is not None:
-        print(f"error: {why}", file=sys.stderr)
-        return 2
+    for why in (reversed_cameras_problem(args.reversed_cameras),
+                heavy_share_problem(args.heavy_share)):
+        if why is not None:
+            print(f"error: {why}", file=sys.stderr)
+            return 2
     for name in ("init", "score"):
         path = getattr(args, name)
         if path is not None and not path.is_file():
