@@ -82,6 +82,9 @@ def _recorded(path: Path, topic_name: str) -> list:
 def test_deploy_file_closed_loop_then_recorded_advice_replays_identically(tmp_path):
     flow = tomllib.loads((config.ROOT / "deploy" / "dataflow.toml").read_text())
     flow["workdir"] = str(config.ROOT)
+    # a loaded machine: the recorder writes its backlog before it finishes the file, which can
+    # take longer than the deploy file's grace period (then SIGKILL leaves it unfinished)
+    flow.setdefault("supervisor", {})["grace_s"] = 30.0
     hub = free_port()
     report = tmp_path / "twin.json"
     rec_dir = tmp_path / "rec"

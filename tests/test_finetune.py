@@ -371,7 +371,9 @@ def test_bad_rehearsal_options_are_exit_code_2_before_any_clip_is_read(tmp_path,
     for opt, msg in ((["--rehearse-pairs", "-1"], "--rehearse-pairs must be >= 0"),
                      (["--rehearse-heavy-share", "0.9"], "--rehearse-heavy-share 0.9: must "
                                                          "be in 0..0.5"),
-                     (["--rehearse-reversed-cameras", "8"], "must be in 0..7")):
+                     (["--rehearse-reversed-cameras", "8"], "must be in 0..7"),
+                     (["--rehearse-near-cameras", "6"], "--rehearse-near-cameras 6: must be "
+                                                        "in 0..5 (with 2 turned round")):
         assert finetune.main(["--clip", str(clip), "--rehearse-pairs", "10", *opt]) == 2
         err = capsys.readouterr().err
         assert msg in err and str(clip) not in err

@@ -278,6 +278,8 @@ def test_training_command_refuses_bad_arguments_by_name(tmp_path, capsys):
     assert "--score" in err and "none.pt" in err
     assert main(["--out", str(tmp_path), "--heavy-share", "0.7"]) == 2
     assert "--heavy-share 0.7" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path), "--near-cameras", "8"]) == 2
+    assert "--near-cameras 8: must be in 0..7" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
 
 
@@ -315,3 +317,41 @@ def test_the_training_data_cache_key_changes_with_the_renderer(tmp_path, monkeyp
     with open(tmp_path / "sim/render.py", "a") as fh:
         fh.write("\n# a changed renderer\n")
     assert DataConfig().key() != before
+
+
+def test_a_near_camera_sees_a_lorry_as_tall_as_the_cctv_clips_and_the_site_pole_does_not():
+    from rampguide import config
+    from services.perception.camera import CameraSetup
+    from services.perception.train import near_camera
+    from sim.render import Effects, Renderer, RenderVehicle, RoadScene
+
+    cfg = config.load()
+    scene = RoadScene.from_site(cfg.site)
+    site = CameraSetup.from_site_values(cfg.site_values).camera
+    rng = np.random.default_rng(3)
+    cams = [near_camera(site, rng) for _ in range(40)]
+    # low, a few metres off the mainline's edge (y -3.5), upstream of where the ramp's curve
+    # comes near the mainline (x about -183)
+    assert all(5.0 <= c.mount_height_m <= 8.0 and -9.0 <= c.y_m <= -6.0 and c.x_m <= -188.0
+               for c in cams)
+    heights = {}
+    for name, cam in (("site", site), ("near", cams[0])):
+        r = Renderer(cam, scene, effects=Effects.none(), supersample=1)
+        # a 12 m lorry in the mainline lane, 20-90 m ahead of the camera, going away
+        boxes = [t.box_px for x in range(20, 100, 10)
+                 for t in r.render([RenderVehicle("h0.0", cam.x_m + x, -1.75, 0.0, 25.0,
+                                                  length_m=12.0)]).truth
+                 if t.in_image_fraction > 0.5]
+        heights[name] = max(b[3] - b[1] for b in boxes)
+    # (the CCTV clip's lorry: 150-300 px near its camera, in the detector's pixels)
+    assert heights["near"] > 150.0 and heights["site"] < 120.0
+
+
+def test_near_cameras_change_the_cache_key_and_leave_the_site_camera_first():
+    from services.perception.train import near_cameras_problem
+
+    assert DataConfig(near_cameras=2).key() != DataConfig().key()
+    assert near_cameras_problem(5, 2) is None
+    assert "--near-cameras 6: must be in 0..5 (with 2 turned round, of 8 cameras per seed)" \
+        == near_cameras_problem(6, 2)
+    assert near_cameras_problem(-1, 0) is not None

@@ -5,7 +5,8 @@
         [--unsure] [--max-size-ratio R] [--carry-frames C] [--max-gap-frames G]
         [--carry-perspective] [--boxes FILE] [--boxes-repeat R] [--mask X1,Y1,X2,Y2]
         [--fps F] [--max-frames N] [--rehearse-pairs N [--rehearse-heavy-share S]
-        [--rehearse-reversed-cameras R]] [--crop WxH] [--scale-range LO:HI]
+        [--rehearse-reversed-cameras R] [--rehearse-near-cameras C]] [--crop WxH]
+        [--scale-range LO:HI]
 
 The clip is split in time: a held-out part (--heldout FIRST:LAST, by default the last
 1 - TRAIN_SHARE of the frames) and, --buffer-frames on either side of it, a gap; the rest is
@@ -78,6 +79,7 @@ from services.perception.train import (
     TrainConfig,
     heavy_share_problem,
     match_detections,
+    near_cameras_problem,
     pseudo_label_table,
     rehearsal_dataset,
     reversed_cameras_problem,
@@ -422,6 +424,11 @@ def build_parser() -> argparse.ArgumentParser:
                     default=REHEARSAL.reversed_cameras, metavar="R",
                     help="of each seed's rendered cameras, this many face the traffic "
                          f"(default {REHEARSAL.reversed_cameras})")
+    ap.add_argument("--rehearse-near-cameras", type=int,
+                    default=REHEARSAL.near_cameras, metavar="C",
+                    help="of each seed's rendered cameras, this many are low poles a few "
+                         "metres from the road, where near vehicles fill the frame "
+                         f"(default {REHEARSAL.near_cameras})")
     return ap
 
 
@@ -436,8 +443,13 @@ def rehearsal_config(args: argparse.Namespace) -> DataConfig:
                                         REHEARSAL.cameras_per_seed,
                                         "--rehearse-reversed-cameras")) is not None:
         raise ValueError(why)
+    if (why := near_cameras_problem(args.rehearse_near_cameras, args.rehearse_reversed_cameras,
+                                    REHEARSAL.cameras_per_seed,
+                                    "--rehearse-near-cameras")) is not None:
+        raise ValueError(why)
     return dataclasses.replace(REHEARSAL, heavy_share=args.rehearse_heavy_share,
-                               reversed_cameras=args.rehearse_reversed_cameras)
+                               reversed_cameras=args.rehearse_reversed_cameras,
+                               near_cameras=args.rehearse_near_cameras)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -551,7 +563,8 @@ def main(argv: list[str] | None = None) -> int:
         train_ds = Dataset.concat([ds, mixed])
         log(f"rehearsal: {len(mixed.pairs)} rendered pairs (lorries "
             f"{rehearse.heavy_share:.0%}, {rehearse.reversed_cameras} cameras per seed facing "
-            f"the traffic) mixed into the {len(ds.pairs)} site pairs: "
+            f"the traffic, {rehearse.near_cameras} near the road) mixed into the "
+            f"{len(ds.pairs)} site pairs: "
             f"{len(mixed.pairs) / len(train_ds.pairs):.0%} of the pairs")
     ref_counts = _reference_counts(reference, h0, h1 + 1)
 

@@ -4,9 +4,10 @@ roadside camera (sim/render.py), and the held-out detection score.
     python -m services.perception.train --out services/perception/weights/ [--minutes M] [--seed S]
         [--init WEIGHTS]   (start from trained weights; services/perception/finetune.py
                             fine-tunes them on a real site's pseudo-labelled video)
-        [--heavy-share S] [--reversed-cameras N]
+        [--heavy-share S] [--reversed-cameras N] [--near-cameras N]
                            (lorries among the mainline vehicles, default 0; cameras per
-                            seed turned round to see the traffic coming, default 0)
+                            seed turned round to see the traffic coming, default 0; cameras
+                            per seed on low poles beside the road, default 0)
     python -m services.perception.train --score WEIGHTS [--heavy-share S]
                            (score weights on the held-out seed, train nothing)
 
@@ -15,10 +16,13 @@ Data: for each training seed one SUMO arm (demand drawn around the site's; with
 once: the site's own camera and cameras whose pose, field of view, sun and realism effects
 (shake, illumination, noise, blur) are drawn around it, so that the detector does not learn
 one background by heart (with --reversed-cameras, the last of them turned round, turn_round,
-so that it sees vehicles from the front too). Frames come in pairs a few frames apart (for the
-identity loss); pairs are spaced seconds apart so the traffic changes between them. Frames and
+so that it sees vehicles from the front too; with --near-cameras, the first of them on low
+poles a few metres from the mainline, near_camera, where near vehicles fill the frame). Frames
+come in pairs a few frames apart (for the identity loss); pairs are spaced seconds apart so the
+traffic changes between them. Frames and
 labels are cached under out/perception-data/ (never in the repository), keyed by the data
-configuration and the source of the renderer, the demand and the network (RENDER_SOURCES).
+configuration and the source of the renderer, the demand and the network (RENDER_SOURCES) and
+of the functions that place the cameras and draw their effects (CAMERA_DRAWS).
 
 Losses: DNN1 on random crops of each pair (scaled, flipped, colour-jittered alike): the focal loss
 of CenterNet on the centre heatmap (Gaussian bumps, Law and Deng's penalty reduction; vehicles
@@ -38,6 +42,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
+import inspect
 import json
 import math
 import sys
@@ -125,6 +130,11 @@ class DataConfig:
     # held-out HOTA fell from 0.780 to 0.749 (docs/PERCEPTION.md, "Lorries and oncoming
     # traffic in training").
     reversed_cameras: int = 0
+    # the first this many jittered cameras of a seed are low poles close to the road
+    # (near_camera), where a lorry near the camera is 150-300 px tall, as on the CCTV clip's
+    # camera; the site's own pole sees nothing taller than about 180 px. 0 for the committed
+    # weights.
+    near_cameras: int = 0
     pairs_per_camera: int = 15
     first_pair_s: float = 100.0         # simulated time of the first pair (traffic built up)
     pair_every_s: float = 2.0
@@ -145,6 +155,8 @@ class DataConfig:
         h = hashlib.sha256(json.dumps(dataclasses.asdict(self), sort_keys=True).encode())
         for rel in RENDER_SOURCES:
             h.update((ROOT / rel).read_bytes())
+        for fn in CAMERA_DRAWS:   # where this module places the cameras and draws their effects
+            h.update(inspect.getsource(fn).encode())
         return h.hexdigest()[:12]
 
 
@@ -413,6 +425,22 @@ def jitter_camera(base: Any, rng: np.random.Generator) -> Any:
         focal_px=base.focal_px * float(rng.uniform(0.85, 1.2)))
 
 
+def near_camera(base: Any, rng: np.random.Generator) -> Any:
+    """A low pole close to the mainline's edge, upstream of the ramp (where no ramp is beside
+    the road), looking down the road: the traffic passes a few metres from it, going away, and
+    near vehicles fill much of the frame and are cut by its edges, as the CCTV clip's lorry is
+    near its camera."""
+    return dataclasses.replace(
+        base,
+        x_m=base.x_m + float(rng.uniform(-110.0, -60.0)),
+        y_m=float(rng.uniform(-9.0, -6.0)),
+        mount_height_m=float(rng.uniform(5.0, 8.0)),
+        yaw_deg=float(rng.uniform(-2.0, 6.0)),
+        pitch_deg=float(rng.uniform(8.0, 14.0)),
+        roll_deg=base.roll_deg + float(rng.uniform(-1.5, 1.5)),
+        focal_px=base.focal_px * float(rng.uniform(1.0, 1.3)))
+
+
 def heavy_share_problem(share: float, option: str = "--heavy-share") -> str | None:
     """Why a lorry share given as option is refused (outside the range of the config key
     sim.heavy.share), or None."""
@@ -431,6 +459,17 @@ def reversed_cameras_problem(n: int, cameras: int = DataConfig.cameras_per_seed,
     if 0 <= n < cameras:
         return None
     return f"{option} {n}: must be in 0..{cameras - 1}"
+
+
+def near_cameras_problem(n: int, reversed_cameras: int,
+                         cameras: int = DataConfig.cameras_per_seed,
+                         option: str = "--near-cameras") -> str | None:
+    """Why a count of near cameras (near_camera) is refused: with the turned-round ones it must
+    leave a seed's first camera, the site's own, as it is; or None."""
+    if 0 <= n < cameras - reversed_cameras:
+        return None
+    return (f"{option} {n}: must be in 0..{cameras - 1 - reversed_cameras} "
+            f"(with {reversed_cameras} turned round, of {cameras} cameras per seed)")
 
 
 # A turned-round camera stands this much further down the road and looks back up it.
@@ -461,6 +500,10 @@ def jitter_effects(rng: np.random.Generator) -> Any:
                    noise_std_dn=float(rng.uniform(1.0, 4.0)))
 
 
+
+# The functions whose source is part of the cache key (DataConfig.key).
+CAMERA_DRAWS = (jitter_camera, near_camera, turn_round, jitter_effects)
+
 def render_dataset(dcfg: DataConfig, log: Callable[[str], None] | None = None) -> Dataset:
     """The training frames of dcfg (SUMO and the renderer, in process)."""
     from services.perception.camera import CameraSetup
@@ -482,7 +525,12 @@ def render_dataset(dcfg: DataConfig, log: Callable[[str], None] | None = None) -
                                        "sim.heavy.share": dcfg.heavy_share})
         renderers = []
         for k in range(dcfg.cameras_per_seed):
-            cam = setup.camera if k == 0 else jitter_camera(setup.camera, rng)
+            if k == 0:
+                cam = setup.camera
+            elif k <= dcfg.near_cameras:
+                cam = near_camera(setup.camera, rng)
+            else:
+                cam = jitter_camera(setup.camera, rng)
             if k > 0 and k >= dcfg.cameras_per_seed - dcfg.reversed_cameras:
                 cam = turn_round(cam)
             fx = Effects() if k == 0 else jitter_effects(rng)
@@ -1166,6 +1214,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reversed-cameras", type=int, default=DataConfig.reversed_cameras,
                     metavar="N", help="of each seed's cameras, this many turned round to face "
                     f"the traffic (default {DataConfig.reversed_cameras})")
+    ap.add_argument("--near-cameras", type=int, default=DataConfig.near_cameras,
+                    metavar="N", help="of each seed's cameras, this many low poles a few "
+                    f"metres from the road (default {DataConfig.near_cameras})")
     ap.add_argument("--score", type=Path, default=None, metavar="WEIGHTS",
                     help="train nothing: score these weights (a perception.pt) on the held-out "
                          "seed and print it")
@@ -1177,6 +1228,7 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --out FOLDER is needed (or --score WEIGHTS)", file=sys.stderr)
         return 2
     for why in (reversed_cameras_problem(args.reversed_cameras),
+                near_cameras_problem(args.near_cameras, args.reversed_cameras),
                 heavy_share_problem(args.heavy_share)):
         if why is not None:
             print(f"error: {why}", file=sys.stderr)
@@ -1191,7 +1243,8 @@ def main(argv: list[str] | None = None) -> int:
         print(msg, flush=True)
 
     torch.set_num_threads(args.threads)
-    dcfg = DataConfig(heavy_share=args.heavy_share, reversed_cameras=args.reversed_cameras)
+    dcfg = DataConfig(heavy_share=args.heavy_share, reversed_cameras=args.reversed_cameras,
+                      near_cameras=args.near_cameras)
     if args.score is not None:
         _log_scores(log, dcfg, evaluate(load_model(args.score), heldout_frames(dcfg)))
         return 0
