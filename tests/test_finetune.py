@@ -352,10 +352,11 @@ def test_site_command_mixes_in_rendered_pairs(tmp_path, rendered_ds, monkeypatch
     out = tmp_path / "site"
     assert finetune.main(["--clip", str(CLIP), "--out", str(out), "--steps", "2",
                           "--max-frames", "120", "--rehearse-pairs", "4",
-                          "--crop", "384x320", "--scale-range", "0.5:2"]) == 0
+                          "--crop", "384x192", "--scale-range", "0.67:1.5"]) == 0
     report = json.loads((out / "site.json").read_text())
-    t = report["train_config"]
-    assert (t["crop_w_px"], t["crop_h_px"], t["scale_range"]) == (384, 320, [0.5, 2.0])
+    t = report["train_config"]  # the options, not the defaults (384x320, 0.5-2)
+    assert (t["crop_w_px"], t["crop_h_px"], t["scale_range"]) == (384, 192, [0.67, 1.5])
+    assert (finetune.FINETUNE.crop_h_px, finetune.FINETUNE.scale_range) == (320, (0.5, 2.0))
     r = report["rehearsal"]
     assert r["pairs"] == 4 and r["site_pairs"] == report["dataset"]["pairs"]
     assert r["data_config"]["heavy_share"] == TINY_RENDERED.heavy_share

@@ -347,11 +347,36 @@ def test_a_near_camera_sees_a_lorry_as_tall_as_the_cctv_clips_and_the_site_pole_
     assert heights["near"] > 150.0 and heights["site"] < 120.0
 
 
-def test_near_cameras_change_the_cache_key_and_leave_the_site_camera_first():
-    from services.perception.train import near_cameras_problem
+def test_near_cameras_change_the_cache_key_and_leave_the_site_camera_first(monkeypatch):
+    from rampguide import config
+    from services.perception import train as tr
+    from services.perception.camera import CameraSetup
+    from sim.render import Effects
 
     assert DataConfig(near_cameras=2).key() != DataConfig().key()
-    assert near_cameras_problem(5, 2) is None
+    before = DataConfig().key()
+    monkeypatch.setattr(tr, "CAMERA_DRAWS", (*tr.CAMERA_DRAWS[:-1], tr.heavy_share_problem))
+    assert DataConfig().key() != before  # another way of drawing the cameras: rendered afresh
+    monkeypatch.undo()
+    assert tr.near_cameras_problem(5, 2) is None
     assert "--near-cameras 6: must be in 0..5 (with 2 turned round, of 8 cameras per seed)" \
-        == near_cameras_problem(6, 2)
-    assert near_cameras_problem(-1, 0) is not None
+        == tr.near_cameras_problem(6, 2)
+    assert tr.near_cameras_problem(-1, 0) is not None
+    with pytest.raises(ValueError, match="near or turned round, not both"):
+        DataConfig(near_cameras=6, reversed_cameras=2)
+    site = CameraSetup.from_site_values(config.load().site_values).camera
+    # without near cameras, the draws are those made before they existed: pose, then effects
+    rng = np.random.default_rng([20260, 4])
+    want = [(site, Effects())]
+    for _ in range(7):
+        cam = tr.jitter_camera(site, rng)
+        want.append((cam, tr.jitter_effects(rng)))
+    want[-2:] = [(tr.turn_round(c), fx) for c, fx in want[-2:]]
+    got = tr.seed_cameras(DataConfig(reversed_cameras=2), site, np.random.default_rng([20260, 4]))
+    assert got == want
+    got = tr.seed_cameras(DataConfig(near_cameras=3, reversed_cameras=2), site,
+                          np.random.default_rng([20260, 4]))
+    assert got[0] == (site, Effects())
+    assert all(5.0 <= c.mount_height_m <= 8.0 and c.x_m <= -188.0 for c, _ in got[1:4])
+    assert all(abs(c.yaw_deg - site.yaw_deg) < 10.0 for c, _ in got[1:6])  # looking down the road
+    assert all(c.yaw_deg - site.yaw_deg > 150.0 for c, _ in got[6:])       # turned round

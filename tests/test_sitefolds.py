@@ -106,6 +106,41 @@ def test_reuse_keeps_only_weights_that_held_out_the_same_frames(tmp_path):
     assert "unreadable" in sitefolds.reusable(fold, (249, 498), 50)
 
 
+def test_reuse_keeps_only_weights_of_the_same_recipe_and_capped_folds_are_named(tmp_path):
+    import json
+    from types import SimpleNamespace
+
+    from services.perception import finetune
+
+    fold = tmp_path / "fold-0"
+    fold.mkdir()
+    (fold / "perception.pt").write_bytes(b"weights")
+    report = {"heldout_frames": [0, 248], "buffer_frames": 50, "rehearsal": None,
+              "train_config": {"steps": 1000, "seed": 0, "crop_w_px": 384, "crop_h_px": 192,
+                               "scale_range": [0.67, 1.5]},
+              "capped_by_minutes": False, "steps_done": 1000}
+    (fold / "site.json").write_text(json.dumps(report))
+    rehearse = finetune.REHEARSAL
+    old = SimpleNamespace(crop=(384, 192), scale_range=(0.67, 1.5), rehearse_pairs=0)
+    assert sitefolds.reusable(fold, (0, 248), 50, None,
+                              sitefolds.recipe_of(old, rehearse, 1000, 0)) is None
+    # the default crop and zoom of today, another seed, rehearsal: each named
+    new = SimpleNamespace(crop=(384, 320), scale_range=(0.5, 2.0),
+                          rehearse_pairs=0)
+    why = sitefolds.reusable(fold, (0, 248), 50, None,
+                             sitefolds.recipe_of(new, rehearse, 1000, 0))
+    assert "crop_h_px 192, not 320" in why and "scale_range [0.67, 1.5], not [0.5, 2.0]" in why
+    assert "seed 0, not 1" in sitefolds.reusable(fold, (0, 248), 50, None,
+                                                 sitefolds.recipe_of(old, rehearse, 1000, 1))
+    reh = SimpleNamespace(crop=(384, 192), scale_range=(0.67, 1.5), rehearse_pairs=100)
+    assert f"rehearsal None, not [100, '{rehearse.key()}']" in sitefolds.reusable(
+        fold, (0, 248), 50, None, sitefolds.recipe_of(reh, rehearse, 1000, 0))
+    assert sitefolds.capped_folds(tmp_path, 3) == {}
+    (fold / "site.json").write_text(json.dumps({**report, "capped_by_minutes": True,
+                                                "steps_done": 812}))
+    assert sitefolds.capped_folds(tmp_path, 3) == {0: 812}
+
+
 def test_site_folds_checks_the_options_it_passes_on_before_any_fold_starts(tmp_path, capsys):
     clip = _cctv_clip()
     out = tmp_path / "folds"

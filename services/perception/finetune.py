@@ -96,9 +96,15 @@ REPORT_FILE = "site.json"
 # (train.TrainConfig), the rest alike. The synthetic-trained weights barely fire on real
 # footage, so the peak rate stays that of training from scratch (on the CCTV clip, 200 steps
 # at 2e-3 gave held-out precision / recall 0.70 / 0.36 against the pseudo-labels, at 1e-3
-# 0.69 / 0.32).
-FINETUNE = TrainConfig(steps=600, lr=2e-3, warmup_steps=30)
-DEFAULT_MINUTES = 8.0
+# 0.69 / 0.32). Crops 320 px tall and zoom 0.5-2, not training's 192 px and 0.67-1.5: a
+# site's camera may stand low and near, where a vehicle is taller than a 192-px crop (the CCTV
+# clip's lorry, 150-300 px) and seldom a whole positive; cross-fitted on that clip, 34 / 33 /
+# 34 of 36 vehicles on one track against 33 / 33 / 33 for the smaller crop (three seeds), and
+# 81-83 count-line crossings found against 79-82 (docs/PERCEPTION.md). A step takes 1.9 times
+# as long.
+FINETUNE = TrainConfig(steps=600, lr=2e-3, warmup_steps=30, crop_h_px=320,
+                       scale_range=(0.5, 2.0))
+DEFAULT_MINUTES = 15.0
 SWEEP_THRESHOLDS = (0.2, 0.3, 0.4, 0.5)
 IOUS = (0.5, 0.3)
 MIN_FRAMES = 100  # the background model's warm-up and a few tracks on either side of the split

@@ -34,6 +34,7 @@ import json
 import subprocess
 import sys
 import time
+from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -70,10 +71,12 @@ def add_scores(scores: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def reusable(folder: Path, window: tuple[int, int], buffer_frames: int,
-             hand_trained_on: list[int] | None = None) -> str | None:
+             hand_trained_on: list[int] | None = None,
+             recipe: Mapping[str, Any] | None = None) -> str | None:
     """None when folder holds weights fine-tuned with exactly this held-out window and buffer
     and, hand_trained_on, the same hand-boxed frames in training (None: none; its site.json
-    says so); else why not."""
+    says so), and, with recipe, the same training entries (recipe's keys of its train_config,
+    and "rehearsal": [pairs, data key] or None); else why not."""
     report = folder / "site.json"
     if not (folder / WEIGHTS_FILE).is_file() or not report.is_file():
         return f"no weights and report in {folder}"
@@ -91,7 +94,38 @@ def reusable(folder: Path, window: tuple[int, int], buffer_frames: int,
     if had != want:
         return (f"its weights trained on hand-boxed frames {had or 'none'}, not "
                 f"{want or 'none'}")
+    if recipe is not None:
+        tc = done.get("train_config") if isinstance(done.get("train_config"), dict) else {}
+        reh = done.get("rehearsal")
+        got = {k: tc.get(k) for k in recipe if k != "rehearsal"}
+        got["rehearsal"] = ([reh.get("pairs"), reh.get("data_key")] if isinstance(reh, dict)
+                            else None)
+        diff = [f"{k} {got.get(k)!r}, not {v!r}" for k, v in recipe.items()
+                if got.get(k) != v]
+        if diff:
+            return "its weights were fine-tuned with " + "; ".join(diff)
     return None
+
+
+def capped_folds(out: Path, folds: int) -> dict[int, int]:
+    """Fold -> steps done, of the folds in out whose fine-tune --minutes stopped."""
+    capped = {}
+    for i in range(folds):
+        try:
+            done = json.loads((out / f"fold-{i}" / "site.json").read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(done, dict) and done.get("capped_by_minutes"):
+            capped[i] = int(done.get("steps_done", 0))
+    return capped
+
+
+def recipe_of(passed: Any, rehearse: Any, steps: int, seed: int) -> dict[str, Any]:
+    """What reusable compares of a fold's training: the options site-folds passes on."""
+    return {"steps": steps, "seed": seed, "crop_w_px": passed.crop[0],
+            "crop_h_px": passed.crop[1], "scale_range": [float(v) for v in passed.scale_range],
+            "rehearsal": [passed.rehearse_pairs, rehearse.key()] if passed.rehearse_pairs
+            else None}
 
 
 def _score_weights(weights: Path, clip: Path, ref: xing.Reference,
@@ -161,8 +195,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--buffer-frames", type=int, default=50,
                     help="frames on either side of a part not trained on either (default 50)")
     ap.add_argument("--steps", type=int, default=1000, help="fine-tuning steps per fold")
-    ap.add_argument("--minutes", type=float, default=15.0,
-                    help="wall-time cap of each fold's training")
+    ap.add_argument("--minutes", type=float, default=25.0,
+                    help="wall-time cap of each fold's training (default 25; a fold it "
+                         "stops is warned of)")
     ap.add_argument("--seed", type=int, default=0, help="training seed")
     ap.add_argument("--init", type=Path, default=WEIGHTS_DIR / WEIGHTS_FILE,
                     help="weights every fold starts from, and that are scored beside them "
@@ -179,8 +214,10 @@ def main(argv: list[str] | None = None) -> int:
                          "does (pass on --no-boxes for pseudo-labels alone)")
     ap.add_argument("--reuse", action="store_true",
                     help="keep the folds' weights already in --out whose site.json holds out "
-                         "the same frames with the same buffer, and only score them (after a "
-                         "change to the count reference, say); others are fine-tuned again")
+                         "the same frames with the same buffer and hand frames, fine-tuned "
+                         "with the same steps, seed, crop, zoom and rehearsal, and only score "
+                         "them (after a change to the count reference, say); others are "
+                         "fine-tuned again")
     args, extra = ap.parse_known_args(argv)
     clip: Path = args.clip.resolve()
     if not clip.is_file():
@@ -269,6 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     out: Path = (args.out or ROOT / "out" / "perception-site" / f"{clip.stem}-folds").resolve()
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    recipe = recipe_of(passed, rehearse, args.steps, args.seed) if args.reuse else None
 
     def fine_tune(i: int) -> int:
         a, b = windows[i]
@@ -278,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
                 k for k in train_hand.frames
                 if any(s <= k < e for s, e in training_segments(n_frames, (a, b),
                                                                  args.buffer_frames)))
-            why = reusable(folder, (a, b), args.buffer_frames, trained_on)
+            why = reusable(folder, (a, b), args.buffer_frames, trained_on, recipe)
             if why is None:
                 return 0
             print(f"fold {i}: {why}; fine-tuning it again", flush=True)
@@ -303,6 +341,11 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     print(f"fine-tuned in {time.perf_counter() - t0:.0f} s; scoring", flush=True)
+    capped = capped_folds(out, args.folds)
+    for i, done in capped.items():
+        print(f"warning: fold {i} was stopped by --minutes {args.minutes:g} after {done} of "
+              f"{args.steps} steps: it is not the recipe's fine-tune (a busy machine?)",
+              file=sys.stderr, flush=True)
 
     def fold_score(i: int) -> dict[str, Any]:
         return _score_weights(out / f"fold-{i}" / WEIGHTS_FILE, clip, ref, [windows[i]])[0]
@@ -323,6 +366,7 @@ def main(argv: list[str] | None = None) -> int:
                   for w, s, s0 in zip(windows, tuned, initial, strict=True)],
         "fine_tuned": add_scores(tuned), "initial": add_scores(initial),
         "seconds": round(time.perf_counter() - t0, 1),
+        "folds_stopped_by_minutes": sorted(capped),
     }
     if hand_tuned:
         result["hand_boxes"] = {"file": hand.source, "fine_tuned": hand_box_totals(hand_tuned),

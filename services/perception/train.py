@@ -149,6 +149,15 @@ class DataConfig:
     heldout_pairs: int = 20
     heldout_pair_every_s: float = 1.5
 
+    def __post_init__(self) -> None:
+        if self.cameras_per_seed < 1 or not (
+                0 <= self.reversed_cameras < self.cameras_per_seed
+                and 0 <= self.near_cameras < self.cameras_per_seed - self.reversed_cameras):
+            raise ValueError(
+                f"{self.cameras_per_seed} cameras per seed, {self.near_cameras} near and "
+                f"{self.reversed_cameras} turned round: the site's own camera comes first, and "
+                "a camera is near or turned round, not both")
+
     def key(self) -> str:
         """The cache key: this configuration and the source of what draws the frames (the
         renderer, the demand, the network), so that a changed renderer renders afresh."""
@@ -500,14 +509,37 @@ def jitter_effects(rng: np.random.Generator) -> Any:
                    noise_std_dn=float(rng.uniform(1.0, 4.0)))
 
 
+def seed_cameras(dcfg: DataConfig, site_camera: Any, rng: np.random.Generator
+                 ) -> list[tuple[Any, Any]]:
+    """One seed's cameras and their effects, (camera, sim.render.Effects) each: the site's own
+    first, as it is; then dcfg.near_cameras near_camera poles; then jittered ones, the last
+    dcfg.reversed_cameras of them turned round. Drawn from rng in that order, a camera's pose
+    before its effects."""
+    from sim.render import Effects
 
-# The functions whose source is part of the cache key (DataConfig.key).
-CAMERA_DRAWS = (jitter_camera, near_camera, turn_round, jitter_effects)
+    out = []
+    for k in range(dcfg.cameras_per_seed):
+        if k == 0:
+            cam = site_camera
+        elif k <= dcfg.near_cameras:
+            cam = near_camera(site_camera, rng)
+        else:
+            cam = jitter_camera(site_camera, rng)
+        if k > 0 and k >= dcfg.cameras_per_seed - dcfg.reversed_cameras:
+            cam = turn_round(cam)
+        out.append((cam, Effects() if k == 0 else jitter_effects(rng)))
+    return out
+
+
+# The functions whose source is part of the cache key (DataConfig.key): where a seed's cameras
+# stand and what effects they have.
+CAMERA_DRAWS = (seed_cameras, jitter_camera, near_camera, turn_round, jitter_effects)
+
 
 def render_dataset(dcfg: DataConfig, log: Callable[[str], None] | None = None) -> Dataset:
     """The training frames of dcfg (SUMO and the renderer, in process)."""
     from services.perception.camera import CameraSetup
-    from sim.render import Effects, Renderer, RoadScene
+    from sim.render import Renderer, RoadScene
 
     base_cfg = _site_config()
     setup = CameraSetup.from_site_values(base_cfg.site_values)
@@ -523,19 +555,9 @@ def render_dataset(dcfg: DataConfig, log: Callable[[str], None] | None = None) -
         cfg = base_cfg.with_overrides({"sim.mainline_vph": round(mainline),
                                        "sim.ramp_vph": round(ramp),
                                        "sim.heavy.share": dcfg.heavy_share})
-        renderers = []
-        for k in range(dcfg.cameras_per_seed):
-            if k == 0:
-                cam = setup.camera
-            elif k <= dcfg.near_cameras:
-                cam = near_camera(setup.camera, rng)
-            else:
-                cam = jitter_camera(setup.camera, rng)
-            if k > 0 and k >= dcfg.cameras_per_seed - dcfg.reversed_cameras:
-                cam = turn_round(cam)
-            fx = Effects() if k == 0 else jitter_effects(rng)
-            renderers.append(Renderer(cam, scene, effects=fx, seed=seed * 100 + k,
-                                      frame_rate_hz=setup.frame_rate_hz))
+        renderers = [Renderer(cam, scene, effects=fx, seed=seed * 100 + k,
+                              frame_rate_hz=setup.frame_rate_hz)
+                     for k, (cam, fx) in enumerate(seed_cameras(dcfg, setup.camera, rng))]
         n0 = len(frames)
         _render_pairs(cfg, seed, renderers, setup.frame_rate_hz, dcfg.first_pair_s,
                       dcfg.pair_every_s, dcfg.pairs_per_camera, dcfg.max_pair_gap_frames, rng,
