@@ -150,13 +150,13 @@ class DataConfig:
     heldout_pair_every_s: float = 1.5
 
     def __post_init__(self) -> None:
-        if self.cameras_per_seed < 1 or not (
-                0 <= self.reversed_cameras < self.cameras_per_seed
-                and 0 <= self.near_cameras < self.cameras_per_seed - self.reversed_cameras):
-            raise ValueError(
-                f"{self.cameras_per_seed} cameras per seed, {self.near_cameras} near and "
-                f"{self.reversed_cameras} turned round: the site's own camera comes first, and "
-                "a camera is near or turned round, not both")
+        why = (reversed_cameras_problem(self.reversed_cameras, self.cameras_per_seed,
+                                        "reversed_cameras")
+               or near_cameras_problem(self.near_cameras, self.reversed_cameras,
+                                       self.cameras_per_seed, "near_cameras"))
+        if why is not None:
+            raise ValueError(f"{why}: the site's own camera comes first, and a camera is near "
+                             "or turned round, not both")
 
     def key(self) -> str:
         """The cache key: this configuration and the source of what draws the frames (the
