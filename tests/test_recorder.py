@@ -452,6 +452,42 @@ def test_live_recording_holds_what_was_published(tmp_path, buses):
     assert c.get("seq_gaps", 0) == 0 and c.get("queue_overflow", 0) == 0
 
 
+@pytest.mark.parametrize("drain_s", [0.0, 30.0])
+def test_stop_bounds_the_drain_counts_what_it_drops_and_finishes_the_file(tmp_path, buses,
+                                                                          drain_s):
+    # A backlog queued before the writer thread runs: with no drain time nothing more is
+    # written (all of it is counted as dropped_at_stop), with ample time all of it is; in both
+    # cases the file is finished and holds exactly what was counted as written.  The backlog is
+    # put on the queue directly: a real backlog needs a disk slower than the writer's drain.
+    rec_bus, _ = buses
+    w = writer(tmp_path)
+    recorder = Recorder(rec_bus, w, queue_size=50_000, drain_s=drain_s)
+    n = 20_000
+    for i in range(n):
+        recorder._queue.put_nowait((CLOCK_KEY, clock(i + 1, T0 + i * MS), T0 + i * MS))
+    recorder.start()
+    recorder.stop()
+    c = recorder.counters()
+    written = c.get("written.sim.clock", 0)
+    assert written + c.get("dropped_at_stop", 0) >= n
+    if drain_s == 0.0:
+        assert c.get("dropped_at_stop", 0) > n // 2, c
+    else:
+        # (dropped_at_stop may still count heartbeats that arrived once stopping had begun)
+        assert written == n, c
+    assert w.current_path is None and recorder.error is None
+    summary, msgs = read_log(w.files[0])
+    assert summary is not None  # finished: summary and footer written
+    assert sum(1 for _, ch, _ in msgs if ch.topic == CLOCK_KEY) == written
+
+
+def test_a_negative_or_infinite_drain_is_refused(buses, tmp_path):
+    rec_bus, _ = buses
+    for bad in (-1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="drain_s"):
+            Recorder(rec_bus, writer(tmp_path), drain_s=bad)
+
+
 def test_the_service_finishes_its_file_on_sigint(tmp_path):
     port, rec_port = free_port(), free_port()
     out = tmp_path / "rec"

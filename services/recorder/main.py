@@ -22,8 +22,11 @@ The service is a thin shell around core.LogWriter. What it adds:
 * The Bus gives the liveliness token and the heartbeat; the heartbeat's counters include the
   recorder's (`recorder.written`, `recorder.seq_missing`, ...), so a supervisor sees whether
   the recorder works, and `healthy` is False for a while after a write error.
-* SIGINT and SIGTERM stop it cleanly: subscriptions end, the queue is drained, the open file is
-  finished (summary and footer), and the final counters are logged.
+* SIGINT and SIGTERM stop it cleanly: the queue is drained, the open file is finished (summary
+  and footer), subscriptions end, and the final counters are logged. The drain is bounded
+  (`--drain-s`, default DRAIN_S): on a loaded machine a backlog can take longer to write than
+  a supervisor's grace period, and a SIGKILL mid-drain would leave the file unfinished, so what
+  is still queued at the limit is counted as `dropped_at_stop` and the file is finished.
 """
 
 from __future__ import annotations
@@ -56,6 +59,9 @@ QUEUE_SIZE = 100_000
 UNHEALTHY_AFTER_ERROR_S = 10.0
 LOG_INTERVAL_S = 5.0
 STATUS_INTERVAL_S = 60.0
+# At stop, queued samples are written for at most this long; the rest are counted as dropped.
+# Well inside the deploy files' grace_s (5 s), leaving time to finish the file.
+DRAIN_S = 2.0
 
 
 class RecorderBus(Bus):
@@ -80,11 +86,15 @@ class Recorder:
     the recorder's thread from start() on, and closed by stop()."""
 
     def __init__(self, bus: Bus, writer: LogWriter, *, queue_size: int = QUEUE_SIZE,
-                 tick_s: float = TICK_S, clock: Callable[[], int] = time.time_ns) -> None:
+                 tick_s: float = TICK_S, drain_s: float = DRAIN_S,
+                 clock: Callable[[], int] = time.time_ns) -> None:
+        if not (math.isfinite(drain_s) and drain_s >= 0):
+            raise ValueError(f"drain_s must be a number >= 0, not {drain_s!r}")
         self.bus = bus
         self.writer = writer
         self._clock = clock
         self._tick_s = tick_s
+        self._drain_s = drain_s
         self._queue: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize=queue_size)
         self._lock = threading.Lock()  # the writer, also read by the heartbeat thread
         # Counted on Zenoh's threads, which must never wait for the writer (it may be fsyncing).
@@ -137,18 +147,35 @@ class Recorder:
                     topics.wildcard(name, site=self.bus.site), self._on_sample))
 
     def stop(self, timeout_s: float = 10.0) -> None:
-        """Write what is queued, finish the open file, then end the subscriptions.
+        """Write what is queued (for at most drain_s), finish the open file, then end the
+        subscriptions.
 
         The file comes first: at shutdown every peer leaves at once and undeclaring can wait on
         them for seconds, longer than a supervisor's grace period; a file finished first is
-        safe whatever happens after. Samples that arrive once stopping has begun are dropped."""
+        safe whatever happens after. Samples that arrive once stopping has begun, and those
+        still queued when drain_s is up, are not written: they are counted as
+        `dropped_at_stop`. timeout_s bounds the wait for the writer thread beyond drain_s (a
+        write or fsync in progress)."""
         subs, self._subscribers = self._subscribers, []
         self._stopping.set()
         if self._thread is not None:
-            self._thread.join(timeout_s)
+            self._thread.join(self._drain_s + timeout_s)
             if self._thread.is_alive():
-                _log.error("the writer thread did not finish within %.0f s", timeout_s)
+                _log.error("the writer thread did not finish within %.0f s",
+                           self._drain_s + timeout_s)
                 return
+        left = 0
+        while True:
+            try:
+                self._queue.get_nowait()
+            except queue.Empty:
+                break
+            left += 1
+        if left:
+            with self._extra_lock:
+                self._extra["dropped_at_stop"] = self._extra.get("dropped_at_stop", 0) + left
+            _log.warning("stopping: %d queued samples not written (the drain is limited to "
+                         "%g s)", left, self._drain_s)
         with self._lock:
             try:
                 self.writer.close()
@@ -165,6 +192,9 @@ class Recorder:
         try:
             if sample.kind != zenoh.SampleKind.PUT:
                 return
+            if self._stopping.is_set():
+                self._count("dropped_at_stop")
+                return
             self._queue.put_nowait((str(sample.key_expr), sample.payload.to_bytes(),
                                     self._clock()))
         except queue.Full:
@@ -176,12 +206,14 @@ class Recorder:
         last_tick = self._clock()
         tick_ns = int(self._tick_s * 1e9)
         drain: int | None = None  # once stopping: how many queued samples are still written
+        deadline = math.inf  # once stopping: when the drain gives up (time.monotonic)
         while True:
             if drain is None and self._stopping.is_set():
                 drain = self._queue.qsize()
+                deadline = time.monotonic() + self._drain_s
             if drain is not None:
-                if drain <= 0:
-                    return
+                if drain <= 0 or time.monotonic() >= deadline:
+                    return  # stop() counts what is left in the queue
                 drain -= 1
             try:
                 item: tuple[str, bytes, int] | None = self._queue.get(timeout=self._tick_s)
@@ -253,6 +285,10 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
                    help="also record messages that fail validation (counted all the same)")
     p.add_argument("--no-fsync", action="store_true",
                    help="do not fsync after each flush (a machine crash may then lose more)")
+    p.add_argument("--drain-s", type=_non_negative, default=DRAIN_S,
+                   help="at stop, write queued samples for at most this many seconds, then "
+                        "count the rest as dropped_at_stop and finish the file; keep it under "
+                        f"the supervisor's grace (default {DRAIN_S:g})")
     p.add_argument("--instance", default="1", help="instance name (default 1)")
     p.add_argument("--log-level", default="INFO",
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"))
@@ -287,7 +323,7 @@ def run(args: argparse.Namespace) -> int:
         except (ValueError, zenoh.ZError) as e:
             _log.error("cannot join the bus: %s", e)
             return 1
-        recorder = Recorder(bus, writer)
+        recorder = Recorder(bus, writer, drain_s=args.drain_s)
         bus.extra_counters = recorder.counters
         try:
             recorder.start()
@@ -309,7 +345,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _summary(c: dict[str, int]) -> str:
     keys = ("received", "written", "unregistered", "unrecorded", "undecodable", "rejected",
-            "seq_gaps", "seq_missing", "seq_backwards", "queue_overflow", "write_errors", "files")
+            "seq_gaps", "seq_missing", "seq_backwards", "queue_overflow", "dropped_at_stop",
+            "write_errors", "files")
     return ", ".join(f"{k}={c.get(k, 0)}" for k in keys)
 
 
