@@ -207,6 +207,49 @@ def test_site_command_uses_the_clips_own_hand_boxes_within_the_frames_read(tmp_p
     assert report["hand_boxes"] is None and "hand_boxes" not in report["after"]
 
 
+OVERPASS = CLIP.parent / "highway_overpass_320x240.avi"
+
+
+@needs_clip
+def test_site_command_trains_on_another_clips_hand_frames_too(tmp_path, capsys):
+    import cv2
+
+    from services.perception.handboxes import load_hand_boxes
+
+    if not OVERPASS.is_file():
+        pytest.skip(f"shared clip {OVERPASS} is absent")
+    out = tmp_path / "site"
+    assert finetune.main(["--clip", str(CLIP), "--out", str(out), "--steps", "1",
+                          "--max-frames", "120", "--no-boxes"]) == 0
+    alone = json.loads((out / "site.json").read_text())
+    assert alone["other_clips"] == []
+    assert finetune.main(["--clip", str(CLIP), "--out", str(out), "--steps", "1",
+                          "--max-frames", "120", "--no-boxes", "--boxes-repeat", "2",
+                          "--other-clip", str(OVERPASS)]) == 0
+    report = json.loads((out / "site.json").read_text())
+    hb = load_hand_boxes(finetune.clip_hand_boxes(OVERPASS.name))
+    (o,) = report["other_clips"]
+    assert o["clip"] == OVERPASS.name and o["frames"] == sorted(hb.frames)
+    assert o["boxes"] == hb.boxes_total() and o["pairs"] == 2 * len(hb.frames)
+    # the site's own dataset is the same; the other clip's pairs come on top of it
+    assert report["dataset"] == alone["dataset"]
+    assert f"other clip {OVERPASS.name}: {len(hb.frames)} hand-boxed frames" \
+        in capsys.readouterr().out
+    # an other clip without hand boxes, a missing one, the site's own clip: exit code 2
+    plain = tmp_path / "plain_camera.avi"
+    vw = cv2.VideoWriter(str(plain), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, (64, 48))
+    for _ in range(3):
+        vw.write(np.zeros((48, 64, 3), np.uint8))
+    vw.release()
+    for other, says in ((plain, "no hand boxes for it"),
+                        (tmp_path / "nowhere.avi", "no such clip"),
+                        (CLIP, "the site's own clip")):
+        assert finetune.main(["--clip", str(CLIP), "--out", str(tmp_path / "x"), "--steps",
+                              "1", "--max-frames", "120", "--other-clip", str(other)]) == 2
+        assert f"--other-clip {other}: " in (err := capsys.readouterr().err) and says in err
+    assert not (tmp_path / "x").exists()
+
+
 def test_a_missing_clip_or_weights_is_exit_code_2_naming_the_file(tmp_path, capsys):
     missing = tmp_path / "no_such_clip.avi"
     assert finetune.main(["--clip", str(missing), "--out", str(tmp_path / "o")]) == 2
@@ -339,8 +382,8 @@ def test_rehearsal_pairs_are_drawn_by_seed_and_bounded(rendered_ds):
     draws = [rehearsal_dataset(TINY_RENDERED, 3, s, cache, lambda msg: None).frames
              for s in (6, 7, 8)]
     assert any(not np.array_equal(a.frames, d) for d in draws)
-    with pytest.raises(ValueError, match="7 rehearsal pairs asked for, the rendered data "
-                                         "have 6"):
+    with pytest.raises(ValueError, match="--rehearse-pairs 7: the rendered data have 6 "
+                                         "pairs"):
         rehearsal_dataset(TINY_RENDERED, 7, 5, cache, lambda msg: None)
 
 
@@ -364,7 +407,7 @@ def test_site_command_mixes_in_rendered_pairs(tmp_path, rendered_ds, monkeypatch
     assert "from the cache" in capsys.readouterr().out  # the fixture's frames, not rendered
     assert finetune.main(["--clip", str(CLIP), "--out", str(out), "--steps", "2",
                           "--max-frames", "120", "--rehearse-pairs", "9"]) == 2
-    assert "9 rehearsal pairs asked for, the rendered data have 6" in capsys.readouterr().err
+    assert "--rehearse-pairs 9: the rendered data have 6 pairs" in capsys.readouterr().err
 
 
 def test_bad_rehearsal_options_are_exit_code_2_before_any_clip_is_read(tmp_path, capsys):

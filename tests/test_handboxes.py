@@ -13,6 +13,7 @@ from services.perception.sitefolds import hand_box_totals
 from services.perception.train import HAND_ID_BASE, HAND_ID_STRIDE, Dataset
 
 CCTV_BOXES = xing.REFERENCE_DIR / "highway_cctv_320x240_25fps.boxes.toml"
+OVERPASS_BOXES = xing.REFERENCE_DIR / "highway_overpass_320x240.boxes.toml"
 
 
 def _doc(**frame):
@@ -159,4 +160,15 @@ def test_train_site_finds_a_clips_own_hand_boxes_by_its_name():
 
     assert clip_hand_boxes("highway_cctv_320x240_25fps.avi") == CCTV_BOXES
     assert clip_hand_boxes("/any/folder/highway_cctv_320x240_25fps.avi") == CCTV_BOXES
-    assert clip_hand_boxes("highway_overpass_320x240.avi") is None
+    assert clip_hand_boxes("highway_overpass_320x240.avi") == OVERPASS_BOXES
+    assert clip_hand_boxes("some_other_camera.avi") is None
+
+
+def test_the_overpass_clips_hand_boxes_read_and_hold_its_box_truck():
+    hb = load_hand_boxes(OVERPASS_BOXES, (240, 320), 1700, "highway_overpass_320x240.avi")
+    assert sorted(hb.frames) == [160, 175, 190, 205, 220, 235, 250, 265, 280, 290]
+    assert hb.boxes_total() == 38
+    # the truck is the tallest box of each frame from 190 on, and grows as it nears
+    tallest = [float((fb.boxes[:, 3] - fb.boxes[:, 1]).max())
+               for k, fb in sorted(hb.frames.items()) if 190 <= k < 280]
+    assert tallest == sorted(tallest) and tallest[-1] > 100

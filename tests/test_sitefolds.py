@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -121,20 +123,33 @@ def test_reuse_keeps_only_weights_of_the_same_recipe_and_capped_folds_are_named(
               "capped_by_minutes": False, "steps_done": 1000}
     (fold / "site.json").write_text(json.dumps(report))
     rehearse = finetune.REHEARSAL
-    old = SimpleNamespace(crop=(384, 192), scale_range=(0.67, 1.5), rehearse_pairs=0)
+    old = SimpleNamespace(crop=(384, 192), scale_range=(0.67, 1.5), rehearse_pairs=0,
+                          other_clip=[])
     assert sitefolds.reusable(fold, (0, 248), 50, None,
                               sitefolds.recipe_of(old, rehearse, 1000, 0)) is None
     # the default crop and zoom of today, another seed, rehearsal: each named
     new = SimpleNamespace(crop=(384, 320), scale_range=(0.5, 2.0),
-                          rehearse_pairs=0)
+                          rehearse_pairs=0, other_clip=[])
     why = sitefolds.reusable(fold, (0, 248), 50, None,
                              sitefolds.recipe_of(new, rehearse, 1000, 0))
     assert "crop_h_px 192, not 320" in why and "scale_range [0.67, 1.5], not [0.5, 2.0]" in why
     assert "seed 0, not 1" in sitefolds.reusable(fold, (0, 248), 50, None,
                                                  sitefolds.recipe_of(old, rehearse, 1000, 1))
-    reh = SimpleNamespace(crop=(384, 192), scale_range=(0.67, 1.5), rehearse_pairs=100)
+    reh = SimpleNamespace(crop=(384, 192), scale_range=(0.67, 1.5), rehearse_pairs=100,
+                          other_clip=[])
     assert f"rehearsal None, not [100, '{rehearse.key()}']" in sitefolds.reusable(
         fold, (0, 248), 50, None, sitefolds.recipe_of(reh, rehearse, 1000, 0))
+    # other clips' hand frames trained on: a report without them (older ones too) differs
+    other = SimpleNamespace(**{**vars(old), "other_clip": [Path("/v/highway_overpass.avi")]})
+    assert "other_clips [], not ['highway_overpass.avi']" in sitefolds.reusable(
+        fold, (0, 248), 50, None, sitefolds.recipe_of(other, rehearse, 1000, 0))
+    (fold / "site.json").write_text(json.dumps(
+        {**report, "other_clips": [{"clip": "highway_overpass.avi", "frames": [160]}]}))
+    assert sitefolds.reusable(fold, (0, 248), 50, None,
+                              sitefolds.recipe_of(other, rehearse, 1000, 0)) is None
+    assert "other_clips ['highway_overpass.avi'], not []" in sitefolds.reusable(
+        fold, (0, 248), 50, None, sitefolds.recipe_of(old, rehearse, 1000, 0))
+    (fold / "site.json").write_text(json.dumps(report))
     assert sitefolds.capped_folds(tmp_path, 3) == {}
     (fold / "site.json").write_text(json.dumps({**report, "capped_by_minutes": True,
                                                 "steps_done": 812}))
@@ -148,7 +163,18 @@ def test_site_folds_checks_the_options_it_passes_on_before_any_fold_starts(tmp_p
     assert "not options of `rampguide train site`" in capsys.readouterr().err
     assert sitefolds.main(["--clip", str(clip), "--out", str(out), "--heldout", "0:10"]) == 2
     assert "--heldout is set by site-folds" in capsys.readouterr().err
+    assert sitefolds.main(["--clip", str(clip), "--out", str(out), "--other-clip",
+                           str(tmp_path / "nowhere.avi")]) == 2
+    assert f"--other-clip {tmp_path / 'nowhere.avi'}: no such clip" in capsys.readouterr().err
     assert not out.exists()  # nothing was started
+
+
+def test_site_folds_passes_other_clips_on_as_absolute_paths(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert sitefolds._absolute_other_clips(
+        ["--crop", "384x320", "--other-clip", "v/a.avi", "--other-clip=b.avi"]) == [
+        "--crop", "384x320", "--other-clip", str(tmp_path / "v" / "a.avi"),
+        "--other-clip=" + str(tmp_path / "b.avi")]
 
 
 def test_site_folds_names_a_bad_hand_box_file_before_any_fold_starts(tmp_path, capsys):

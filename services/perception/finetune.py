@@ -6,7 +6,7 @@
         [--carry-perspective] [--boxes FILE] [--boxes-repeat R] [--mask X1,Y1,X2,Y2]
         [--fps F] [--max-frames N] [--rehearse-pairs N [--rehearse-heavy-share S]
         [--rehearse-reversed-cameras R] [--rehearse-near-cameras C]] [--crop WxH]
-        [--scale-range LO:HI]
+        [--scale-range LO:HI] [--other-clip VIDEO ...]
 
 The clip is split in time: a held-out part (--heldout FIRST:LAST, by default the last
 1 - TRAIN_SHARE of the frames) and, --buffer-frames on either side of it, a gap; the rest is
@@ -21,11 +21,14 @@ blob's label becomes 'don't care' and the carried boxes are the labels (off by d
 and 50 were measured, docs/PERCEPTION.md). With --boxes FILE (services/perception/handboxes.py),
 frames boxed by hand replace the pseudo-labels where they lie in the training part (each paired
 with itself --boxes-repeat times) and are the ground truth the detector is scored against where
-they lie in the held-out part. With --rehearse-pairs N, N pairs of rendered training data
-(train.py's; by default with lorries and cameras facing the traffic, REHEARSAL) are mixed into
-the pairs trained on, so that the fine-tune keeps what they teach and the site's video cannot
-(rehearsal). On the held-out frames, before and after fine-tuning, are
-reported:
+they lie in the held-out part. With --other-clip VIDEO (repeatable), the hand-boxed frames of
+another camera's clip (its committed <stem>.boxes.toml in services/perception/reference/) are
+trained on as well, each paired with itself --boxes-repeat times: real vehicles of a kind the
+site's own video has too few of (the CCTV clip has one lorry). With --rehearse-pairs N, N
+pairs of rendered training data (train.py's; by default with lorries and cameras facing the
+traffic, REHEARSAL) are mixed into the pairs trained on, so that the fine-tune keeps what they
+teach and the site's video cannot (rehearsal). On the held-out frames, before and after
+fine-tuning, are reported:
 
 * the detector's precision and recall at IoU 0.5 against the pseudo-labels of those frames.
   Pseudo-labels are NOT ground truth: they miss vehicles that stand still or whose blobs
@@ -355,6 +358,23 @@ def _mask_arg(text: str) -> tuple[int, int, int, int]:
     return x1, y1, x2, y2
 
 
+def other_clip_boxes(clip: Path) -> tuple[HandBoxes, list[np.ndarray]]:
+    """The committed hand boxes of another camera's clip and its frames up to the last one
+    boxed; HandBoxError or ClipError, naming the clip, if either cannot be used."""
+    if not clip.is_file():
+        raise ClipError(f"--other-clip {clip}: no such clip")
+    file = clip_hand_boxes(clip.name)
+    if file is None:
+        raise HandBoxError(f"--other-clip {clip}: no hand boxes for it "
+                           f"({REFERENCE_DIR / (clip.stem + '.boxes.toml')})")
+    last = max(load_hand_boxes(file, clip_name=clip.name).frames)
+    frames, _ = read_clip(clip, None, last + 1)
+    if len(frames) <= last:
+        raise ClipError(f"--other-clip {clip}: {len(frames)} readable frames, but {file} "
+                        f"boxes frame {last}")
+    return load_hand_boxes(file, frames[0].shape[:2], len(frames), clip.name), frames
+
+
 def _error(msg: str) -> int:
     print(f"error: {msg}", file=sys.stderr)
     return 2
@@ -410,6 +430,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--boxes-repeat", type=int, default=HAND_REPEAT,
                     help="times each hand-boxed frame is in the training pairs (default "
                          f"{HAND_REPEAT})")
+    ap.add_argument("--other-clip", type=Path, action="append", default=[], metavar="VIDEO",
+                    help="also train on the hand-boxed frames of another camera's clip (its "
+                         "<stem>.boxes.toml in services/perception/reference/), each paired "
+                         "with itself --boxes-repeat times; repeatable (default none)")
     ap.add_argument("--max-frames", type=int, default=None,
                     help="use only the first N frames of the clip (quick checks)")
     ap.add_argument("--crop", type=_crop_arg, default=(FINETUNE.crop_w_px, FINETUNE.crop_h_px),
@@ -509,6 +533,19 @@ def main(argv: list[str] | None = None) -> int:
         frames, fps = read_clip(clip, fps, args.max_frames)
     except ClipError as err:
         return _error(str(err))
+    others: list[tuple[Path, HandBoxes, Dataset]] = []
+    for other in args.other_clip:
+        if other.resolve() == clip.resolve():
+            return _error(f"--other-clip {other}: the site's own clip (its hand boxes are "
+                          "--boxes)")
+        try:
+            ob, oframes = other_clip_boxes(other)
+        except (ClipError, HandBoxError) as err:
+            return _error(str(err))
+        others.append((other, ob, Dataset.from_pseudo_labels(
+            oframes, {}, width_px=TRAIN_WIDTH_PX, hand=ob.frames,
+            hand_repeat=args.boxes_repeat)))
+        del oframes
     params = BootstrapParams(mask_boxes=mask, max_size_ratio=args.max_size_ratio,
                              carry_frames=args.carry_frames, max_gap_frames=args.max_gap_frames,
                              perspective_carry=args.carry_perspective)
@@ -565,8 +602,13 @@ def main(argv: list[str] | None = None) -> int:
     if len(ds.pairs) == 0 or n_pos == 0:
         return _error(f"{clip}: no pseudo-labels in the training part (no moving vehicles?)")
     train_ds = ds
+    for other, ob, ods in others:
+        log(f"other clip {other.name}: {len(ob.frames)} hand-boxed frames, "
+            f"{ob.boxes_total()} boxes ({ob.source}), {len(ods.pairs)} pairs")
+    if others or mixed is not None:
+        train_ds = Dataset.concat([ds, *(o[2] for o in others),
+                                   *([mixed] if mixed is not None else [])])
     if mixed is not None:
-        train_ds = Dataset.concat([ds, mixed])
         log(f"rehearsal: {len(mixed.pairs)} rendered pairs (lorries "
             f"{rehearse.heavy_share:.0%}, {rehearse.reversed_cameras} cameras per seed facing "
             f"the traffic, {rehearse.near_cameras} near the road) mixed into the "
@@ -620,6 +662,9 @@ def main(argv: list[str] | None = None) -> int:
         "hand_boxes": None if hand is None else {
             "file": hand.source, "frames": len(hand.frames), "boxes": hand.boxes_total(),
             "trained_on": hand_train, "held_out": hand_heldout, "repeat": args.boxes_repeat},
+        "other_clips": [{"clip": o.name, "file": ob.source, "frames": sorted(ob.frames),
+                         "boxes": ob.boxes_total(), "pairs": len(ods.pairs)}
+                        for o, ob, ods in others],
         "pseudo_labels_heldout": ref_counts,
         "dataset": {"frames": len(ds.frames), "pairs": len(ds.pairs), "boxes": n_pos,
                     "dont_care": len(ds.labels) - n_pos,

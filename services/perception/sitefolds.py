@@ -43,7 +43,12 @@ from services.perception import crossings as xing
 from services.perception.footage import CLIPS, run_clip
 from services.perception.handboxes import HandBoxError, load_hand_boxes
 from services.perception.model import SCORE_THRESHOLD, WEIGHTS_DIR, WEIGHTS_FILE
-from services.perception.train import DATA_CACHE, ROOT, load_or_render
+from services.perception.train import (
+    DATA_CACHE,
+    ROOT,
+    load_or_render,
+    rehearsal_size_problem,
+)
 
 __all__ = ["add_scores", "fold_windows", "main", "reusable"]
 
@@ -76,7 +81,7 @@ def reusable(folder: Path, window: tuple[int, int], buffer_frames: int,
     """None when folder holds weights fine-tuned with exactly this held-out window and buffer
     and, hand_trained_on, the same hand-boxed frames in training (None: none; its site.json
     says so), and, with recipe, the same training entries (recipe's keys of its train_config,
-    and "rehearsal": [pairs, data key] or None); else why not."""
+    "rehearsal": [pairs, data key] or None, "other_clips": sorted clip names); else why not."""
     report = folder / "site.json"
     if not (folder / WEIGHTS_FILE).is_file() or not report.is_file():
         return f"no weights and report in {folder}"
@@ -97,9 +102,12 @@ def reusable(folder: Path, window: tuple[int, int], buffer_frames: int,
     if recipe is not None:
         tc = done.get("train_config") if isinstance(done.get("train_config"), dict) else {}
         reh = done.get("rehearsal")
-        got = {k: tc.get(k) for k in recipe if k != "rehearsal"}
+        got = {k: tc.get(k) for k in recipe if k not in ("rehearsal", "other_clips")}
         got["rehearsal"] = ([reh.get("pairs"), reh.get("data_key")] if isinstance(reh, dict)
                             else None)
+        others = done.get("other_clips")
+        got["other_clips"] = sorted(o.get("clip") for o in others if isinstance(o, dict)) \
+            if isinstance(others, list) else []
         diff = [f"{k} {got.get(k)!r}, not {v!r}" for k, v in recipe.items()
                 if got.get(k) != v]
         if diff:
@@ -125,7 +133,20 @@ def recipe_of(passed: Any, rehearse: Any, steps: int, seed: int) -> dict[str, An
     return {"steps": steps, "seed": seed, "crop_w_px": passed.crop[0],
             "crop_h_px": passed.crop[1], "scale_range": [float(v) for v in passed.scale_range],
             "rehearsal": [passed.rehearse_pairs, rehearse.key()] if passed.rehearse_pairs
-            else None}
+            else None, "other_clips": sorted(Path(c).name for c in passed.other_clip)}
+
+
+def _absolute_other_clips(extra: list[str]) -> list[str]:
+    """extra with the paths of its --other-clip options made absolute."""
+    out: list[str] = []
+    for i, e in enumerate(extra):
+        if i and extra[i - 1] == "--other-clip":
+            out.append(str(Path(e).resolve()))
+        elif e.startswith("--other-clip="):
+            out.append("--other-clip=" + str(Path(e.split("=", 1)[1]).resolve()))
+        else:
+            out.append(e)
+    return out
 
 
 def _score_weights(weights: Path, clip: Path, ref: xing.Reference,
@@ -215,7 +236,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reuse", action="store_true",
                     help="keep the folds' weights already in --out whose site.json holds out "
                          "the same frames with the same buffer and hand frames, fine-tuned "
-                         "with the same steps, seed, crop, zoom and rehearsal, and only score "
+                         "with the same steps, seed, crop, zoom, rehearsal and other clips, "
+                         "and only score "
                          "them (after a change to the count reference, say); others are "
                          "fine-tuned again")
     args, extra = ap.parse_known_args(argv)
@@ -246,6 +268,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    for other in passed.other_clip:
+        if not other.is_file() or clip_hand_boxes(other.name) is None:
+            print(f"error: --other-clip {other}: no such clip, or no hand boxes for it in "
+                  f"{xing.REFERENCE_DIR}", file=sys.stderr)
+            return 2
+    extra = _absolute_other_clips(extra)  # the folds run in the project's folder
     for flag in ("--heldout", "--buffer-frames", "--out", "--steps", "--minutes", "--seed",
                  "--init", "--max-frames"):
         if any(e == flag or e.startswith(flag + "=") for e in extra):
@@ -297,9 +325,9 @@ def main(argv: list[str] | None = None) -> int:
         # rendered (and cached) once here, so that folds fine-tuned at once do not each render
         # it and write the same cache
         rendered = load_or_render(rehearse, DATA_CACHE, lambda msg: print(msg, flush=True))
-        if passed.rehearse_pairs > len(rendered.pairs):
-            print(f"error: --rehearse-pairs {passed.rehearse_pairs}: the rendered data have "
-                  f"{len(rendered.pairs)} pairs", file=sys.stderr)
+        if (why := rehearsal_size_problem(passed.rehearse_pairs,
+                                          len(rendered.pairs))) is not None:
+            print(f"error: {why}", file=sys.stderr)
             return 2
         del rendered
     init: Path = args.init.resolve()

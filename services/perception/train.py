@@ -80,6 +80,7 @@ __all__ = [
     "match_detections",
     "pseudo_label_table",
     "rehearsal_dataset",
+    "rehearsal_size_problem",
     "render_dataset",
     "to_detector_px",
     "train",
@@ -1181,15 +1182,22 @@ def load_or_render(dcfg: DataConfig, cache: Path | None, log: Callable[[str], No
     return ds
 
 
+def rehearsal_size_problem(n_pairs: int, available: int) -> str | None:
+    """Why n_pairs rehearsal pairs cannot be drawn from rendered data of `available` pairs, or
+    None (train site's and eval site-folds' --rehearse-pairs)."""
+    if 0 < n_pairs <= available:
+        return None
+    return f"--rehearse-pairs {n_pairs}: the rendered data have {available} pairs"
+
+
 def rehearsal_dataset(dcfg: DataConfig, n_pairs: int, seed: int, cache: Path | None,
                       log: Callable[[str], None]) -> Dataset:
     """n_pairs of dcfg's rendered training pairs (from the cache, else rendered and cached),
     drawn at random by seed: to mix into a site fine-tune's batches, so that the fine-tune
     keeps what the rendered data taught (rehearsal; services/perception/finetune.py)."""
     ds = load_or_render(dcfg, cache, log)
-    if not 0 < n_pairs <= len(ds.pairs):
-        raise ValueError(f"{n_pairs} rehearsal pairs asked for, the rendered data have "
-                         f"{len(ds.pairs)}")
+    if (why := rehearsal_size_problem(n_pairs, len(ds.pairs))) is not None:
+        raise ValueError(why)
     rng = np.random.default_rng([seed, 7002])
     return ds.subset(np.sort(rng.choice(len(ds.pairs), n_pairs, replace=False)))
 
