@@ -358,15 +358,26 @@ def _mask_arg(text: str) -> tuple[int, int, int, int]:
     return x1, y1, x2, y2
 
 
-def other_clip_boxes(clip: Path) -> tuple[HandBoxes, list[np.ndarray]]:
-    """The committed hand boxes of another camera's clip and its frames up to the last one
-    boxed; HandBoxError or ClipError, naming the clip, if either cannot be used."""
+def other_clip_problem(clip: Path, site_clip: Path) -> str | None:
+    """Why --other-clip clip cannot be trained on beside site_clip's own frames (missing, the
+    site's clip itself, no committed hand boxes), or None."""
     if not clip.is_file():
-        raise ClipError(f"--other-clip {clip}: no such clip")
+        return f"--other-clip {clip}: no such clip"
+    if clip.resolve() == site_clip.resolve():
+        return f"--other-clip {clip}: the site's own clip (its hand boxes are --boxes)"
+    if clip_hand_boxes(clip.name) is None:
+        return (f"--other-clip {clip}: no hand boxes for it "
+                f"({REFERENCE_DIR / (clip.stem + '.boxes.toml')})")
+    return None
+
+
+def other_clip_boxes(clip: Path) -> tuple[HandBoxes, list[np.ndarray]]:
+    """The committed hand boxes of another camera's clip (other_clip_problem has passed) and its
+    frames up to the last one boxed; HandBoxError or ClipError, naming the clip, if either
+    cannot be used."""
     file = clip_hand_boxes(clip.name)
     if file is None:
-        raise HandBoxError(f"--other-clip {clip}: no hand boxes for it "
-                           f"({REFERENCE_DIR / (clip.stem + '.boxes.toml')})")
+        raise HandBoxError(f"--other-clip {clip}: no hand boxes for it")
     last = max(load_hand_boxes(file, clip_name=clip.name).frames)
     frames, _ = read_clip(clip, None, last + 1)
     if len(frames) <= last:
@@ -535,9 +546,8 @@ def main(argv: list[str] | None = None) -> int:
         return _error(str(err))
     others: list[tuple[Path, HandBoxes, Dataset]] = []
     for other in args.other_clip:
-        if other.resolve() == clip.resolve():
-            return _error(f"--other-clip {other}: the site's own clip (its hand boxes are "
-                          "--boxes)")
+        if (why := other_clip_problem(other, clip)) is not None:
+            return _error(why)
         try:
             ob, oframes = other_clip_boxes(other)
         except (ClipError, HandBoxError) as err:

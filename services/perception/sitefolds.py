@@ -251,6 +251,7 @@ def main(argv: list[str] | None = None) -> int:
         build_parser,
         clip_hand_boxes,
         hand_box_scores,
+        other_clip_problem,
         read_clip,
         rehearsal_config,
         training_segments,
@@ -269,9 +270,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     for other in passed.other_clip:
-        if not other.is_file() or clip_hand_boxes(other.name) is None:
-            print(f"error: --other-clip {other}: no such clip, or no hand boxes for it in "
-                  f"{xing.REFERENCE_DIR}", file=sys.stderr)
+        if (why := other_clip_problem(other, clip)) is not None:
+            print(f"error: {why}", file=sys.stderr)
             return 2
     extra = _absolute_other_clips(extra)  # the folds run in the project's folder
     for flag in ("--heldout", "--buffer-frames", "--out", "--steps", "--minutes", "--seed",

@@ -117,9 +117,9 @@ class Recorder:
                 out[k] = out.get(k, 0) + v
         return out
 
-    def _count(self, counter: str) -> None:
+    def _count(self, counter: str, n: int = 1) -> None:
         with self._extra_lock:
-            self._extra[counter] = self._extra.get(counter, 0) + 1
+            self._extra[counter] = self._extra.get(counter, 0) + n
 
     def _report(self, kind: str, key: str, text: str) -> None:
         """Log a problem at most once per key and kind every LOG_INTERVAL_S."""
@@ -172,8 +172,7 @@ class Recorder:
                 break
             left += 1
         if left:
-            with self._extra_lock:
-                self._extra["dropped_at_stop"] = self._extra.get("dropped_at_stop", 0) + left
+            self._count("dropped_at_stop", left)
             _log.warning("stopping: %d queued samples not written (the drain is limited to "
                          "%g s)", left, self._drain_s)
         with self._lock:
