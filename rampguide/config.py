@@ -149,6 +149,11 @@ SITE_KEYS: tuple[Key, ...] = (
         "tracks farther than this from the pole are not published: the camera's useful range "
         "(far off a box is a few pixels and a false positive on a marking stands still), m",
         10, 5000),
+    Key("camera.point_offset_m", float,
+        "added to the distance along the road of a track's position point (the box's ground "
+        "contact point, perception.position_point) to give the front bumper, the position the "
+        "rest of the system uses; it depends on the pole's pose (rampguide eval tracking "
+        "measures it), m", -20, 20),
     Key("camera.calibration.image_px", list,
         "calibration points in the image, [u, v] px (pixel centres; (0, 0) is the top-left "
         "pixel), paired in order with camera.calibration.road_m", -100000, 100000),
@@ -276,13 +281,11 @@ PARAM_KEYS: tuple[Key, ...] = (
         choices=("paper", "default")),
     Key("perception.position_point", str,
         "the image point of a box that stands for the vehicle: 'contact' (bottom centre) or "
-        "'centre' (the paper)", choices=("contact", "centre")),
+        "'centre' (the paper); the site's camera.point_offset_m goes with it",
+        choices=("contact", "centre")),
     Key("perception.stabilize", bool,
         "undo the pole's sway before the homography: each frame's shift against the scene at "
         "rest (services/perception/stabilize.py)"),
-    Key("perception.point_offset_m", float,
-        "added to the distance along the road of that point to give the front bumper, m "
-        "(measured by rampguide eval tracking)", -20, 20),
     # The RSU gateway (services/rsu_gateway, docs/LIVE.md and docs/OBU_PROTOCOL.md)
     Key("rsu_gateway.clock", str,
         "the gateway's clock for the radio: 'wall' on a real site; 'sim' follows the twin's "

@@ -78,6 +78,42 @@ def test_pipeline_tracks_rendered_vehicles_at_their_true_road_position(rendered)
 
 
 @pytest.mark.sumo
+def test_the_point_offset_is_the_cameras_own(rendered, tmp_path):
+    import cv2
+
+    from services.perception.main import build_pipeline
+
+    out, _pos = rendered
+    base = config.load()
+    assert base.site_values["camera.point_offset_m"] == 3.5
+    _s, _f, pipe = build_pipeline(base, None)
+    _s, _f, bare = build_pipeline(config.load(overrides=["site.camera.point_offset_m=0"]), None)
+    shifts = []
+    for k, f in enumerate(sorted((out / "img1").glob("*.png"))[:12]):
+        img = cv2.imread(str(f))
+        a = pipe.process(img, t_ns=int(k * 40e6), frame_index=k).tracks.tracks
+        b = bare.process(img, t_ns=int(k * 40e6), frame_index=k).tracks.tracks
+        assert [t.track_id for t in a] == [t.track_id for t in b]
+        shifts += [ta.distance_m - tb.distance_m for ta, tb in zip(a, b, strict=True)]
+    assert len(shifts) > 10 and np.allclose(shifts, 3.5)
+    # another pole of the site brings its own offset in its camera file
+    cam2 = config.ROOT / "deploy" / "sites" / "cameras" / "cam2.toml"
+    other = tmp_path / "cam3.toml"
+    other.write_text(cam2.read_text().replace('id = "cam2"', 'id = "cam3"').replace(
+        "point_offset_m = 3.5", "point_offset_m = 4.25"))
+    _s, _f, pipe3 = build_pipeline(config.with_camera(base, other), None)
+    assert pipe3.point_offset_m == 4.25 and pipe3.camera_id == "cam3"
+    with pytest.raises(config.ConfigError, match="missing key 'camera.point_offset_m'"):
+        config.with_camera(base, _write(tmp_path / "cam4.toml", "\n".join(
+            ln for ln in other.read_text().splitlines() if "point_offset_m" not in ln)))
+
+
+def _write(path, text):
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.sumo
 def test_tracks_beyond_the_camera_range_are_counted_not_published(rendered):
     import cv2
 

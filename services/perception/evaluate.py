@@ -22,9 +22,10 @@ least ``MIN_VISIBILITY`` visible, ``MIN_SIDE_PX`` on their shorter side); a trac
 vehicle outside that set (IoU >= 0.3), or whose road point is beyond the range, is neither a hit
 nor a false positive (MOTChallenge's distractor rule, and an evaluation region on the road).
 Road position: for every tracker box matched to a ground-truth box (IoU >= 0.5), the distance
-along the road of its point plus ``perception.point_offset_m`` against the vehicle's true front
-bumper (SUMO's position) on the same part; median and 90th percentile within ``RANGE_M``. The
-offset itself is measured on a separate calibration sequence and reported. Timing: CPU per
+along the road of its point plus the point offset against the vehicle's true front bumper
+(SUMO's position) on the same part; median and 90th percentile within ``RANGE_M``. The offset
+(a camera's ``camera.point_offset_m`` in the live service) is measured here on a separate
+calibration sequence and reported. Timing: CPU per
 frame of detection + embedding + association on one thread, median.
 """
 

@@ -49,7 +49,7 @@ def build_pipeline(cfg: config.Config, weights: str | None, tracker_mode: str | 
     roadmap = RoadMap.from_site(cfg.site, geometry(cfg))
     return setup, fit, CameraPipeline(setup.camera_id, detector, tracker, fit.road_from_image,
                                       roadmap, site=cfg.site.name,
-                                      point_offset_m=p["perception.point_offset_m"],
+                                      point_offset_m=cfg.site_values["camera.point_offset_m"],
                                       stabilizer=Stabilizer() if p["perception.stabilize"]
                                       else None,
                                       camera_xy_m=(setup.camera.x_m, setup.camera.y_m),

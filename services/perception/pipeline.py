@@ -12,11 +12,11 @@ centre in the paper's mode) is mapped to the road plane by the homography, and s
 the lane by ``point_offset_m`` so that it stands for the vehicle's front bumper, the point the
 rest of the system (SUMO, guidance) calls the vehicle's position: for a camera that sees the
 traffic from behind, the contact point of the box is the car's rear, about a car length behind
-its front. The offset is a site parameter (``perception.point_offset_m``), measured by
-``rampguide eval tracking``. Tracks farther from the pole than ``max_range_m`` (the site's
-``camera.max_range_m``) are counted and not published. With a stabiliser
-(services/perception/stabilize.py, ``perception.stabilize``), the point is first moved back by
-the frame's sway, since the homography is the pole's at rest.
+its front. The offset belongs to the camera's pose (the site or camera file's
+``camera.point_offset_m``), measured by ``rampguide eval tracking``. Tracks farther from the
+pole than ``max_range_m`` (the site's ``camera.max_range_m``) are counted and not published.
+With a stabiliser (services/perception/stabilize.py, ``perception.stabilize``), the point is
+first moved back by the frame's sway, since the homography is the pole's at rest.
 """
 
 from __future__ import annotations
