@@ -125,6 +125,29 @@ def test_a_dont_care_box_over_a_vehicle_keeps_that_vehicles_centre():
     assert weight[0, 28, 10] == 1.0  # the road is background
 
 
+def test_a_vehicle_cut_by_the_crop_is_a_positive_only_from_min_kept():
+    from services.perception.train import TrainConfig, make_batch
+
+    # a frame as wide as the crop and three crops tall, one vehicle as tall as the frame: at
+    # zoom 1 every crop keeps a third of its box (the frame's bottom padding aside)
+    frame = np.full((1, 960, 384, 3), 90, np.uint8)
+    labels = np.array([[0, 1, 142.0, 0.0, 242.0, 959.0, 1.0, 1.0]])
+    ds = Dataset(frame, labels, np.array([[0, 0]]))
+    for share, centres in ((0.3, 2), (0.6, 0)):
+        tcfg = TrainConfig(crop_w_px=384, crop_h_px=320, scale_range=(1.0, 1.0),
+                           positive_min_kept=share)
+        for seed in range(5):
+            batch = make_batch(ds, np.array([0]), np.random.default_rng(seed), tcfg, 4)
+            assert len(batch.centre_index) == centres, (share, seed)
+            if centres:   # its box is the part inside the crop, centred in it
+                cell_y = batch.centre_index[0, 1].item()
+                assert 0 <= cell_y < 80
+                assert abs(batch.size_target[0, 0].item() - np.log(100.0)) < 0.05
+            else:         # not background either: 'don't care' under the box
+                assert batch.neg_weight[0, 0, 40, 48].item() == 0.0
+                assert batch.neg_weight[0, 0, 40, 10].item() == 1.0
+
+
 @needs_clip
 def test_fine_tune_from_the_committed_weights_is_reproducible(site_ds):
     tcfg = dataclasses.replace(finetune.FINETUNE, steps=4, warmup_steps=2, seed=3)
@@ -395,10 +418,12 @@ def test_site_command_mixes_in_rendered_pairs(tmp_path, rendered_ds, monkeypatch
     out = tmp_path / "site"
     assert finetune.main(["--clip", str(CLIP), "--out", str(out), "--steps", "2",
                           "--max-frames", "120", "--rehearse-pairs", "4",
-                          "--crop", "384x192", "--scale-range", "0.67:1.5"]) == 0
+                          "--crop", "384x192", "--scale-range", "0.67:1.5",
+                          "--min-kept", "0.35"]) == 0
     report = json.loads((out / "site.json").read_text())
     t = report["train_config"]  # the options, not the defaults (384x320, 0.5-2)
     assert (t["crop_w_px"], t["crop_h_px"], t["scale_range"]) == (384, 192, [0.67, 1.5])
+    assert t["positive_min_kept"] == 0.35 and finetune.FINETUNE.positive_min_kept == 0.6
     assert (finetune.FINETUNE.crop_h_px, finetune.FINETUNE.scale_range) == (320, (0.5, 2.0))
     r = report["rehearsal"]
     assert r["pairs"] == 4 and r["site_pairs"] == report["dataset"]["pairs"]
@@ -430,7 +455,10 @@ def test_bad_crop_or_zoom_is_an_error_naming_the_option(tmp_path, capsys):
                      (["--crop", "big"], "expected WxH"),
                      (["--scale-range", "2:1"], "need 0.1 <= LO <= HI <= 10"),
                      (["--scale-range", "0:1"], "need 0.1 <= LO <= HI <= 10"),
-                     (["--scale-range", "1:inf"], "need 0.1 <= LO <= HI <= 10")):
+                     (["--scale-range", "1:inf"], "need 0.1 <= LO <= HI <= 10"),
+                     (["--min-kept", "0"], "need 0 < SHARE <= 1"),
+                     (["--min-kept", "1.5"], "need 0 < SHARE <= 1"),
+                     (["--min-kept", "half"], "expected a share")):
         with pytest.raises(SystemExit) as done:
             finetune.main(["--clip", str(clip), *opt])
         assert done.value.code == 2

@@ -268,6 +268,39 @@ def test_training_a_few_steps_is_reproducible(tiny_dataset):
     assert [h["total"] for h in other] != [h["total"] for h in a]
 
 
+def test_a_stride_64_stage_trains_saves_and_exports_and_older_weights_load_without_it(
+        tiny_dataset, tmp_path):
+    from services.perception.model import save_model
+
+    assert load_model().cfg.s64_channels == 0  # the committed weights have none
+    older = {k: v for k, v in ModelConfig().to_dict().items() if k != "s64_channels"}
+    assert ModelConfig.from_dict(older) == ModelConfig()
+    cfg = ModelConfig(s64_channels=32)
+    tcfg = TrainConfig(steps=2, pairs_per_batch=1, crop_w_px=192, crop_h_px=128,
+                       warmup_steps=1, seed=5)
+    res = train(tiny_dataset, tcfg, cfg)
+    assert res.model.cfg == cfg and all(math.isfinite(h["total"]) for h in res.history)
+    plain = sum(p.numel() for p in PerceptionModel().parameters())
+    assert sum(p.numel() for p in res.model.parameters()) > plain
+    save_model(res.model, tmp_path / "p.pt")
+    back = load_model(tmp_path / "p.pt").eval()
+    assert back.cfg == cfg
+    script = export_torchscript(back, tmp_path / "p.ts")
+    image = torch.from_numpy(tiny_dataset.frames[0])
+    x = back.prepare(image)
+    with torch.inference_mode():
+        eager = back.dnn1(x)
+        # the stage is used: without its merge the heatmap differs
+        stage = back.dnn1.merge32
+        back.dnn1.merge32 = torch.nn.Identity()
+        without = back.dnn1(x)
+        back.dnn1.merge32 = stage
+        outputs = [o.numpy() for o in back(image, 0.0)], [o.numpy() for o in script(image, 0.0)]
+    assert not torch.allclose(eager[0], without[0])
+    assert all(np.allclose(a, b, atol=1e-4) for a, b in zip(*outputs, strict=True))
+    assert len(outputs[0][0]) > 0
+
+
 def test_training_command_refuses_bad_arguments_by_name(tmp_path, capsys):
     from services.perception.train import main
 
@@ -280,6 +313,11 @@ def test_training_command_refuses_bad_arguments_by_name(tmp_path, capsys):
     assert "--heavy-share 0.7" in capsys.readouterr().err
     assert main(["--out", str(tmp_path), "--near-cameras", "8"]) == 2
     assert "--near-cameras 8: must be in 0..7" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path), "--s64-channels", "-4"]) == 2
+    assert "--s64-channels -4: must be in 0..1024" in capsys.readouterr().err
+    weights = WEIGHTS_DIR / "perception.pt"
+    assert main(["--out", str(tmp_path), "--s64-channels", "64", "--init", str(weights)]) == 2
+    assert "--s64-channels and --init exclude each other" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
 
 

@@ -124,21 +124,25 @@ def test_reuse_keeps_only_weights_of_the_same_recipe_and_capped_folds_are_named(
     (fold / "site.json").write_text(json.dumps(report))
     rehearse = finetune.REHEARSAL
     old = SimpleNamespace(crop=(384, 192), scale_range=(0.67, 1.5), rehearse_pairs=0,
-                          other_clip=[])
+                          other_clip=[], min_kept=0.6)
     assert sitefolds.reusable(fold, (0, 248), 50, None,
                               sitefolds.recipe_of(old, rehearse, 1000, 0)) is None
     # the default crop and zoom of today, another seed, rehearsal: each named
     new = SimpleNamespace(crop=(384, 320), scale_range=(0.5, 2.0),
-                          rehearse_pairs=0, other_clip=[])
+                          rehearse_pairs=0, other_clip=[], min_kept=0.6)
     why = sitefolds.reusable(fold, (0, 248), 50, None,
                              sitefolds.recipe_of(new, rehearse, 1000, 0))
     assert "crop_h_px 192, not 320" in why and "scale_range [0.67, 1.5], not [0.5, 2.0]" in why
     assert "seed 0, not 1" in sitefolds.reusable(fold, (0, 248), 50, None,
                                                  sitefolds.recipe_of(old, rehearse, 1000, 1))
     reh = SimpleNamespace(crop=(384, 192), scale_range=(0.67, 1.5), rehearse_pairs=100,
-                          other_clip=[])
+                          other_clip=[], min_kept=0.6)
     assert f"rehearsal None, not [100, '{rehearse.key()}']" in sitefolds.reusable(
         fold, (0, 248), 50, None, sitefolds.recipe_of(reh, rehearse, 1000, 0))
+    # a report from before --min-kept was trained with 0.6: reusable for 0.6 (above), not 0.3
+    cut = SimpleNamespace(**{**vars(old), "min_kept": 0.3})
+    assert "positive_min_kept 0.6, not 0.3" in sitefolds.reusable(
+        fold, (0, 248), 50, None, sitefolds.recipe_of(cut, rehearse, 1000, 0))
     # other clips' hand frames trained on: a report without them (older ones too) differs
     other = SimpleNamespace(**{**vars(old), "other_clip": [Path("/v/highway_overpass.avi")]})
     assert "other_clips [], not ['highway_overpass.avi']" in sitefolds.reusable(

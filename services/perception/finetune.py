@@ -350,6 +350,16 @@ def _scale_arg(text: str) -> tuple[float, float]:
     return lo, hi
 
 
+def _kept_arg(text: str) -> float:
+    try:
+        share = float(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a share, e.g. 0.6") from err
+    if not 0.0 < share <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r}: need 0 < SHARE <= 1")
+    return share
+
+
 def _mask_arg(text: str) -> tuple[int, int, int, int]:
     try:
         x1, y1, x2, y2 = (int(v) for v in text.split(","))
@@ -455,6 +465,10 @@ def build_parser() -> argparse.ArgumentParser:
                     metavar="LO:HI", help="zoom of half the crops, drawn log-uniform in this "
                     "range (default {:g}:{:g}; below 1 the crop shows more of the frame)"
                     .format(*FINETUNE.scale_range))
+    ap.add_argument("--min-kept", type=_kept_arg, default=FINETUNE.positive_min_kept,
+                    metavar="SHARE", help="a vehicle cut by a training crop is taught as one "
+                    "(boxed where inside) when at least this share of its box is inside, "
+                    f"'don't care' below (default {FINETUNE.positive_min_kept:g})")
     ap.add_argument("--rehearse-pairs", type=int, default=0, metavar="N",
                     help="mix N rendered training pairs (drawn by --seed) into the site's "
                          "pairs, so the fine-tune keeps what they teach (default 0: none)")
@@ -632,10 +646,12 @@ def main(argv: list[str] | None = None) -> int:
         before["hand_boxes"] = hand_box_scores(init, frames, hand, hand_heldout)
     tcfg = dataclasses.replace(FINETUNE, steps=args.steps, seed=args.seed,
                                crop_w_px=args.crop[0], crop_h_px=args.crop[1],
-                               scale_range=args.scale_range)
+                               scale_range=args.scale_range,
+                               positive_min_kept=args.min_kept)
     log(f"fine-tuning {tcfg.steps} steps of {tcfg.pairs_per_batch} frame pairs from {init} "
         f"({tcfg.crop_w_px}x{tcfg.crop_h_px} crops, zoom {tcfg.scale_range[0]:g}-"
-        f"{tcfg.scale_range[1]:g}; lr {tcfg.lr:g}), at most {args.minutes:g} min, "
+        f"{tcfg.scale_range[1]:g}, cut vehicles kept from {tcfg.positive_min_kept:g}; "
+        f"lr {tcfg.lr:g}), at most {args.minutes:g} min, "
         f"{tcfg.threads} thread")
     res = train(train_ds, tcfg, init_cfg, max_seconds=args.minutes * 60.0, log=log, init=init)
     log(f"trained {res.steps_done} steps in {res.seconds:.0f} s"

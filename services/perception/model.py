@@ -71,6 +71,10 @@ class ModelConfig:
     s8_channels: int = 48
     s16_channels: int = 96
     s32_channels: int = 128
+    # A stride-64 stage merged into the stride-32 one, for vehicles that fill much of a frame
+    # (a lorry near a low pole, 200-300 px tall at 640 wide): 0 for none (the committed
+    # weights), else its channels.
+    s64_channels: int = 0
     neck_channels: int = 32
     feature_channels: int = 32      # channels of F, the map DNN2 reads
     roi_size: int = 7               # RoI Align output bins per side
@@ -141,6 +145,8 @@ class DetectionNet(nn.Module):
     (B, 2, ...: width, height), centre offset in cells (B, 2, ...: x, y, in [0, 1) when trained)
     and the feature map F (B, feature_channels, ...)."""
 
+    __constants__ = ["context"]  # to TorchScript: without the stage its code is left out
+
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         c = cfg
@@ -157,6 +163,14 @@ class DetectionNet(nn.Module):
         # car, 70 px wide, context from all of it.
         self.down32 = nn.Sequential(SeparableBlock(c.s16_channels, c.s32_channels, 2),
                                     SeparableBlock(c.s32_channels, c.s32_channels))
+        # The stride-64 stage (s64_channels > 0): its centre cell's view spans about twice
+        # the stride-32 stage's, the whole of a vehicle 300 px tall.
+        self.context = c.s64_channels > 0
+        if self.context:
+            self.down64 = nn.Sequential(SeparableBlock(c.s32_channels, c.s64_channels, 2),
+                                        SeparableBlock(c.s64_channels, c.s64_channels))
+            self.lat64 = ConvBN(c.s64_channels, c.s32_channels, 1)
+            self.merge32 = SeparableBlock(c.s32_channels, c.s32_channels)
         self.lat32 = ConvBN(c.s32_channels, c.s16_channels, 1)
         self.merge16 = SeparableBlock(c.s16_channels, c.s16_channels)
         self.lat16 = ConvBN(c.s16_channels, c.s8_channels, 1)
@@ -187,6 +201,8 @@ class DetectionNet(nn.Module):
         c8 = self.down8(c4)
         c16 = self.down16(c8)
         c32 = self.down32(c16)
+        if self.context:
+            c32 = self.merge32(c32 + _upsample_to(self.lat64(self.down64(c32)), c32))
         p16 = self.merge16(c16 + _upsample_to(self.lat32(c32), c16))
         p8 = self.merge8(c8 + _upsample_to(self.lat16(p16), c8))
         p4 = self.merge4(self.lat4(c4) + _upsample_to(self.lat8(p8), c4))

@@ -45,6 +45,7 @@ from services.perception.handboxes import HandBoxError, load_hand_boxes
 from services.perception.model import SCORE_THRESHOLD, WEIGHTS_DIR, WEIGHTS_FILE
 from services.perception.train import (
     DATA_CACHE,
+    POSITIVE_MIN_KEPT,
     ROOT,
     load_or_render,
     rehearsal_size_problem,
@@ -55,6 +56,9 @@ __all__ = ["add_scores", "fold_windows", "main", "reusable"]
 COUNT_KEYS = ("counted", "matched", "missed", "track_crossings", "doubles", "false",
               "tracks_on_two_vehicles")
 THROUGH_KEYS = ("vehicles", "one_track", "split", "missed")
+# Training entries a fold's site.json lacks when its weights predate the option, and the value
+# those weights were trained with.
+LATER_KEYS = {"positive_min_kept": POSITIVE_MIN_KEPT}
 
 
 def fold_windows(n_frames: int, folds: int) -> list[tuple[int, int]]:
@@ -102,7 +106,8 @@ def reusable(folder: Path, window: tuple[int, int], buffer_frames: int,
     if recipe is not None:
         tc = done.get("train_config") if isinstance(done.get("train_config"), dict) else {}
         reh = done.get("rehearsal")
-        got = {k: tc.get(k) for k in recipe if k not in ("rehearsal", "other_clips")}
+        got = {k: tc.get(k, LATER_KEYS.get(k)) for k in recipe
+               if k not in ("rehearsal", "other_clips")}
         got["rehearsal"] = ([reh.get("pairs"), reh.get("data_key")] if isinstance(reh, dict)
                             else None)
         others = done.get("other_clips")
@@ -132,6 +137,7 @@ def recipe_of(passed: Any, rehearse: Any, steps: int, seed: int) -> dict[str, An
     """What reusable compares of a fold's training: the options site-folds passes on."""
     return {"steps": steps, "seed": seed, "crop_w_px": passed.crop[0],
             "crop_h_px": passed.crop[1], "scale_range": [float(v) for v in passed.scale_range],
+            "positive_min_kept": float(passed.min_kept),
             "rehearsal": [passed.rehearse_pairs, rehearse.key()] if passed.rehearse_pairs
             else None, "other_clips": sorted(Path(c).name for c in passed.other_clip)}
 

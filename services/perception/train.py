@@ -98,7 +98,9 @@ DATA_CACHE = ROOT / "out" / "perception-data"
 POSITIVE_MIN_VISIBILITY = 0.4
 POSITIVE_MIN_SIDE_PX = 3.0
 POSITIVE_MIN_IN_IMAGE = 0.5
-POSITIVE_MIN_KEPT = 0.6       # share of the box left inside a training crop
+# Share of a box left inside a training crop for it to be a positive (TrainConfig
+# positive_min_kept; below it, ignored): the default of both trainings.
+POSITIVE_MIN_KEPT = 0.6
 IDENTITY_MIN_VISIBILITY = 0.3
 # What the held-out score requires to be found (the rest may be found without counting).
 EVAL_MIN_VISIBILITY = 0.5
@@ -185,6 +187,9 @@ class TrainConfig:
     identity_weight: float = 0.5
     temperature: float = 0.1
     scale_range: tuple[float, float] = (0.67, 1.5)
+    # A vehicle cut by the crop is a positive (its box the part inside the crop) when at least
+    # this share of its box is inside, 'don't care' when less (and none of it background).
+    positive_min_kept: float = POSITIVE_MIN_KEPT
     # A sensor's degradation drawn per pair on top of what the renderer drew (sensor_share of
     # the pairs): Gaussian blur (sigma, px), contrast towards the crop's mean (a dull day), and
     # pixel noise (DN): a camera's lens, weather and gain are not the renderer's few settings.
@@ -701,7 +706,7 @@ def make_batch(ds: Dataset, pair_indices: np.ndarray, rng: np.random.Generator,
             images.append(np.clip(x, 0.0, 1.0).transpose(2, 0, 1))
             lab = ds.labels_of(frame)
             boxes, kept = _to_crop(lab[:, 2:6], x0, y0, scale, cw, ch, flip)
-            positive = _positive_rule(lab) & (kept >= POSITIVE_MIN_KEPT)
+            positive = _positive_rule(lab) & (kept >= tcfg.positive_min_kept)
             positive &= np.minimum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]) \
                 >= POSITIVE_MIN_SIDE_PX
             visible = kept > 0
@@ -1247,12 +1252,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--near-cameras", type=int, default=DataConfig.near_cameras,
                     metavar="N", help="of each seed's cameras, this many low poles a few "
                     f"metres from the road (default {DataConfig.near_cameras})")
+    ap.add_argument("--s64-channels", type=int, default=ModelConfig.s64_channels, metavar="C",
+                    help="a stride-64 stage of C channels in DNN1, for vehicles that fill much "
+                         f"of the frame (default {ModelConfig.s64_channels}: none)")
     ap.add_argument("--score", type=Path, default=None, metavar="WEIGHTS",
                     help="train nothing: score these weights (a perception.pt) on the held-out "
                          "seed and print it")
     args = ap.parse_args(argv)
     if args.minutes <= 0 or args.steps < 1 or args.threads < 1:
         print("error: --minutes must be > 0, --steps and --threads >= 1", file=sys.stderr)
+        return 2
+    if not 0 <= args.s64_channels <= 1024:
+        print(f"error: --s64-channels {args.s64_channels}: must be in 0..1024",
+              file=sys.stderr)
+        return 2
+    if args.init is not None and args.s64_channels != ModelConfig.s64_channels:
+        print("error: --s64-channels and --init exclude each other (the weights bring "
+              "their own model)", file=sys.stderr)
         return 2
     if args.out is None and args.score is None:
         print("error: --out FOLDER is needed (or --score WEIGHTS)", file=sys.stderr)
@@ -1288,7 +1304,8 @@ def main(argv: list[str] | None = None) -> int:
     ds = Dataset(np.ascontiguousarray(ds.frames), ds.labels, ds.pairs)
     log(f"{len(ds.frames)} frames, {len(ds.pairs)} pairs, {len(ds.labels)} boxes "
         f"({int(_positive_rule(ds.labels).sum())} positive) in {render_s:.0f} s")
-    model_cfg = ModelConfig() if args.init is None else load_model(args.init).cfg
+    model_cfg = (ModelConfig(s64_channels=args.s64_channels) if args.init is None
+                 else load_model(args.init).cfg)
     log(f"training {tcfg.steps} steps of {tcfg.pairs_per_batch} frame pairs "
         f"({tcfg.crop_w_px}x{tcfg.crop_h_px} crops) on {args.threads} threads, "
         f"at most {args.minutes:g} min")
