@@ -103,14 +103,11 @@ def test_the_point_offset_is_the_cameras_own(rendered, tmp_path):
         "point_offset_m = 3.5", "point_offset_m = 4.25"))
     _s, _f, pipe3 = build_pipeline(config.with_camera(base, other), None)
     assert pipe3.point_offset_m == 4.25 and pipe3.camera_id == "cam3"
+    without = tmp_path / "cam4.toml"
+    without.write_text("\n".join(ln for ln in other.read_text().splitlines()
+                                 if "point_offset_m" not in ln))
     with pytest.raises(config.ConfigError, match="missing key 'camera.point_offset_m'"):
-        config.with_camera(base, _write(tmp_path / "cam4.toml", "\n".join(
-            ln for ln in other.read_text().splitlines() if "point_offset_m" not in ln)))
-
-
-def _write(path, text):
-    path.write_text(text)
-    return path
+        config.with_camera(base, without)
 
 
 @pytest.mark.sumo

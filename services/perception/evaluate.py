@@ -25,8 +25,8 @@ Road position: for every tracker box matched to a ground-truth box (IoU >= 0.5),
 along the road of its point plus the point offset against the vehicle's true front bumper
 (SUMO's position) on the same part; median and 90th percentile within ``RANGE_M``. The offset
 (a camera's ``camera.point_offset_m`` in the live service) is measured here on a separate
-calibration sequence and reported. Timing: CPU per
-frame of detection + embedding + association on one thread, median.
+calibration sequence and reported. Timing: CPU per frame of detection + embedding +
+association on one thread, median.
 """
 
 from __future__ import annotations
