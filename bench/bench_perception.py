@@ -13,7 +13,9 @@ not trained on, so the detection count per frame is realistic (it sets DNN2's wo
 - channels_last: eager, folded, NHWC tensors;
 - bf16 autocast: eager, folded, convolutions in bfloat16 (oneDNN; fast only on CPUs with
   AVX-512 BF16 or AMX, and it changes the scores a little: reported as the largest score
-  difference and the detection count against the anchor).
+  difference and the detection count against the anchor);
+- two sizes: the default path also run on the frame at half the size, its tall boxes taken in
+  (services/perception/scales.py, the perception.second_scale option; slower by design).
 
 Each variant's time is the median over all frames of all repeats of the wall time of detect(),
 after a warm-up; 'assoc' adds the cosine-similarity Hungarian assignment to the previous frame
@@ -42,6 +44,7 @@ from services.perception.model import (
     PerceptionModel,
     load_model,
 )
+from services.perception.scales import SECOND_SCALE_MIN_HEIGHT, ScaledDetector
 
 
 class _EagerUnfolded:
@@ -150,6 +153,9 @@ def main(argv: list[str] | None = None) -> int:
         "bf16 autocast": lambda: Detector(score_threshold=thr, bf16=True),
         "bf16 + channels_last": lambda: Detector(score_threshold=thr, bf16=True,
                                                  channels_last=True),
+        "fp32 folded, two sizes (second_scale 0.25)": lambda: ScaledDetector(
+            Detector(score_threshold=thr), width_px=None,
+            second_scale_min_height=SECOND_SCALE_MIN_HEIGHT),
     }
     print(f"{len(frames)} frames 640x360 (seed {args.seed}), {args.repeats} repeats, 1 thread, "
           f"torch {torch.__version__}, CPU capability "

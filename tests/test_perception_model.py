@@ -418,3 +418,39 @@ def test_near_cameras_change_the_cache_key_and_leave_the_site_camera_first(monke
     assert all(5.0 <= c.mount_height_m <= 8.0 and c.x_m <= -188.0 for c, _ in got[1:4])
     assert all(abs(c.yaw_deg - site.yaw_deg) < 10.0 for c, _ in got[1:6])  # looking down the road
     assert all(c.yaw_deg - site.yaw_deg > 150.0 for c, _ in got[6:])       # turned round
+
+
+def test_a_lorry_filling_a_near_cameras_view_is_boxed_whole_only_at_two_sizes():
+    """At the frame's full size the committed detector boxes pieces of a lorry 25-30 m from a
+    low pole; run also at half the size (footage.ScaledDetector's second scale), it boxes the
+    whole lorry, in the frame's own pixels."""
+    from rampguide import config
+    from services.perception.camera import CameraSetup
+    from services.perception.core import iou_xyxy
+    from services.perception.model import Detector
+    from services.perception.scales import ScaledDetector
+    from services.perception.train import near_camera
+    from sim.render import Effects, Renderer, RenderVehicle, RoadScene
+
+    cfg = config.load()
+    site = CameraSetup.from_site_values(cfg.site_values).camera
+    cam = near_camera(site, np.random.default_rng(3))
+    r = Renderer(cam, RoadScene.from_site(cfg.site), effects=Effects.none(), supersample=1)
+    det = Detector(score_threshold=0.2)
+    for ahead_m in (25.0, 30.0):
+        frame = r.render([RenderVehicle("h0.0", cam.x_m + ahead_m, -1.75, 0.0, 25.0,
+                                        length_m=12.0),
+                          RenderVehicle("h1.0", cam.x_m + 45.0, -5.25, 0.0, 25.0)])
+        truth = {t.vehicle_id: np.array(t.box_px, float)[None] for t in frame.truth}
+        width = frame.image.shape[1]
+        one = ScaledDetector(det, width_px=width).detect(frame.image)
+        two = ScaledDetector(det, width_px=width,
+                             second_scale_min_height=0.25).detect(frame.image)
+        assert iou_xyxy(truth["h0.0"], one.boxes).max() < 0.5, ahead_m
+        best = int(np.argmax(iou_xyxy(truth["h0.0"], two.boxes)[0]))
+        assert iou_xyxy(truth["h0.0"], two.boxes[best:best + 1])[0, 0] >= 0.5, ahead_m
+        assert two.scores[best] >= 0.5, ahead_m
+        # the car, short, is the first run's box in both
+        car = int(np.argmax(iou_xyxy(truth["h1.0"], one.boxes)[0]))
+        assert iou_xyxy(truth["h1.0"], one.boxes[car:car + 1])[0, 0] >= 0.5
+        assert any(np.allclose(one.boxes[car], b) for b in two.boxes)

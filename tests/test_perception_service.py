@@ -78,6 +78,33 @@ def test_pipeline_tracks_rendered_vehicles_at_their_true_road_position(rendered)
 
 
 @pytest.mark.sumo
+def test_the_service_can_run_the_detector_at_a_second_size(rendered):
+    import cv2
+
+    from services.perception.main import build_pipeline
+    from services.perception.scales import ScaledDetector
+
+    out, _pos = rendered
+    _s, _f, once = build_pipeline(config.load(), None)
+    assert not isinstance(once.detector, ScaledDetector)  # off by default
+    _s, _f, twice = build_pipeline(config.load(overrides=["perception.second_scale=0.25"]),
+                                   None)
+    assert isinstance(twice.detector, ScaledDetector)
+    assert twice.detector.width_px is None and twice.detector.second_scale_min_height == 0.25
+    for k, f in enumerate(sorted((out / "img1").glob("*.png"))[:4]):
+        img = cv2.imread(str(f))
+        a = once.process(img, t_ns=int(k * 40e6), frame_index=k).detections.detections
+        b = twice.process(img, t_ns=int(k * 40e6), frame_index=k).detections.detections
+        # the first run's short boxes are all there; the second size only adds tall ones
+        short = {(d.x1_px, d.y1_px, d.x2_px, d.y2_px) for d in a if d.y2_px - d.y1_px < 90}
+        assert short <= {(d.x1_px, d.y1_px, d.x2_px, d.y2_px) for d in b}
+        assert all(d.y2_px - d.y1_px >= 0.25 * img.shape[0] for d in b
+                   if (d.x1_px, d.y1_px, d.x2_px, d.y2_px) not in
+                   {(e.x1_px, e.y1_px, e.x2_px, e.y2_px) for e in a})
+    with pytest.raises(config.ConfigError, match="perception.second_scale"):
+        config.load(overrides=["perception.second_scale=1.5"])
+
+
 def test_the_point_offset_is_the_cameras_own(rendered, tmp_path):
     import cv2
 

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
@@ -230,3 +231,19 @@ def _cctv_clip():
     if not clip.is_file():
         pytest.skip("the shared CCTV clip is absent")
     return clip
+
+
+def test_the_second_scale_is_a_share_of_the_frame_height(capsys):
+    from services.perception import evaluate, footage, scales
+
+    for main in (footage.main, sitefolds.main, evaluate.main):
+        with pytest.raises(SystemExit) as stop:
+            main(["--second-scale", "1.5"])
+        assert stop.value.code == 2
+        assert "--second-scale: '1.5': a share of the frame's height, 0 to 1" in \
+            capsys.readouterr().err
+    ap = argparse.ArgumentParser()
+    scales.add_second_scale_arg(ap)
+    assert ap.parse_args([]).second_scale is None
+    assert ap.parse_args(["--second-scale"]).second_scale == scales.SECOND_SCALE_MIN_HEIGHT
+    assert ap.parse_args(["--second-scale", "0.4"]).second_scale == 0.4

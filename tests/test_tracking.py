@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -183,3 +184,79 @@ def test_bad_frames_are_rejected_counted_and_change_nothing():
     assert len(tr.update(good, 2.0)) == 1  # the track goes on (hits 2)
     with pytest.raises(ValueError):
         TrackerParams(mode="magic")
+
+
+def _dets(boxes, scores, dim=4, first_unit=0):
+    emb = np.zeros((len(boxes), dim), dtype=np.float32)
+    for i in range(len(boxes)):
+        emb[i, (first_unit + i) % dim] = 1.0
+    return Detections(np.asarray(boxes, float).reshape(-1, 4), np.asarray(scores, float),
+                      np.zeros(len(boxes), dtype=int), emb)
+
+
+def test_a_second_scale_adds_tall_boxes_and_replaces_weaker_ones_it_overlaps():
+    from services.perception.core import merge_second_scale
+
+    first = _dets([[0, 0, 20, 20], [100, 50, 160, 130], [200, 0, 220, 30]], [0.9, 0.3, 0.8])
+    second = _dets([[102, 48, 162, 128],   # on the weak tall box, scores higher: replaces it
+                    [98, 52, 158, 132],    # the same box, lower: the better one wins
+                    [0, 100, 90, 200],     # tall and on nothing: added
+                    [201, 1, 219, 29],     # short: dropped, whatever it scores
+                    [200, -10, 220, 40]],  # tall, on the confident box, lower: left out
+                   [0.6, 0.4, 0.5, 0.99, 0.7], first_unit=1)
+    out = merge_second_scale(first, second, min_height_px=50)
+    assert len(out) == 4
+    np.testing.assert_allclose(out.boxes[0], [0, 0, 20, 20])
+    np.testing.assert_allclose(out.boxes[1], [102, 48, 162, 128])
+    assert out.scores[1] == 0.6
+    np.testing.assert_array_equal(out.embeddings[1], second.embeddings[0])  # its own embedding
+    np.testing.assert_allclose(out.boxes[2], [200, 0, 220, 30])
+    assert out.scores[2] == 0.8
+    np.testing.assert_allclose(out.boxes[3], [0, 100, 90, 200])
+    np.testing.assert_array_equal(out.embeddings[3], second.embeddings[2])
+    # the inputs are left as they were
+    np.testing.assert_allclose(first.boxes[1], [100, 50, 160, 130])
+
+
+def test_a_second_scale_on_an_empty_frame_and_bad_arguments():
+    from services.perception.core import merge_second_scale
+
+    second = _dets([[0, 0, 50, 80], [0, 0, 10, 10]], [0.7, 0.9])
+    out = merge_second_scale(Detections.empty(4), second, min_height_px=40)
+    assert len(out) == 1 and out.scores[0] == 0.7
+    first = _dets([[0, 0, 10, 10]], [0.5])
+    assert merge_second_scale(first, _dets([], []), 40) is first
+    with pytest.raises(ValueError, match="min_iou"):
+        merge_second_scale(first, second, 40, min_iou=0.0)
+    with pytest.raises(ValueError, match="embeddings"):
+        merge_second_scale(first, _dets([[0, 0, 50, 80]], [0.7], dim=8), 40)
+
+
+def test_a_box_many_times_a_tracks_area_is_not_that_track_with_the_area_gate():
+    """A car's track beside a lorry that appears overlapping it and looking alike: without the
+    gate the car's track takes the lorry's box (a track on two vehicles); with it the lorry
+    starts a track of its own and the car's track waits for the car."""
+    assert TrackerParams().max_area_ratio == 4.0
+    e = np.zeros((2, 32), dtype=np.float32)
+    e[0, 0] = 1.0
+    e[1, :2] = (0.8, 0.6)  # cosine 0.8 with the car
+    car = np.array([[93.0, 171.0, 129.0, 203.0]])
+    lorry = np.array([[123.0, 97.0, 248.0, 240.0]])  # 15 times the car's area, IoU 0.03
+
+    def run(**kw):
+        tr = Tracker(TrackerParams(**kw))
+        for k in range(3):
+            tr.update(Detections(car + [0, -k, 0, -k], np.array([0.9]), np.zeros(1, int), e[:1]),
+                      k / 25.0)
+        out = tr.update(Detections(lorry, np.array([0.9]), np.zeros(1, int), e[1:]), 3 / 25.0)
+        return tr, out
+
+    tr, out = run(max_area_ratio=math.inf)
+    assert [o.track_id for o in out] == [1]  # the car's id now on the lorry
+    assert tr.counters.area_gated == 0
+    tr, out = run()  # the default gate, 4
+    assert tr.counters.area_gated == 1
+    assert all(o.track_id != 1 for o in out)
+    assert [t.track_id for t in tr.tracks] == [1, 2]  # the car's track kept, the lorry's new
+    with pytest.raises(ValueError, match="max_area_ratio"):
+        TrackerParams(max_area_ratio=0.5)

@@ -36,6 +36,7 @@ box for both, until they separate) or that were never apart in the clip, and the
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Iterable
 
 import cv2
@@ -151,8 +152,11 @@ def pseudo_label(frames: Iterable[np.ndarray], params: BootstrapParams | None = 
     p = params or BootstrapParams()
     sub = cv2.createBackgroundSubtractorMOG2(history=p.history, varThreshold=p.var_threshold,
                                              detectShadows=True)
+    # blobs merge and split (touching vehicles), so a blob track's box may grow or shrink many
+    # times over in a frame: no area gate here (the pseudo-labels are those of before it)
     tracker = Tracker(TrackerParams(appearance_weight=0.3, max_cost=0.8, min_hits=1,
-                                    max_lost_s=0.4, min_similarity=0.3, birth_max_iou=1.0))
+                                    max_lost_s=0.4, min_similarity=0.3, birth_max_iou=1.0,
+                                    max_area_ratio=math.inf))
     seen: dict[int, list[tuple[int, np.ndarray]]] = {}
     blobs_of: dict[int, np.ndarray] = {}
     n_frames = blobs_total = 0

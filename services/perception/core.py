@@ -13,11 +13,12 @@ Modes (``TrackerParams.mode``):
 * ``default``: what measured better (docs/PERCEPTION.md): a constant-velocity Kalman filter per
   track on the box (centre, width, height) predicts where it is; the cost combines appearance
   (1 - cosine, against an exponential average of the track's embeddings) and overlap
-  (1 - IoU with the predicted box), gated by the predicted box; a second pass gives low-score
-  detections to the tracks left over by IoU alone (occluded cars score low); a lost-track buffer
-  keeps an unmatched track alive for ``max_lost_s`` so it can be re-found with its id; a new
-  track is shown once it has been matched ``min_hits`` times (one-frame false positives never
-  become tracks).
+  (1 - IoU with the predicted box), gated by the predicted box (overlap, and an area within
+  ``max_area_ratio`` of it: a car's track does not take a lorry's box); a second pass gives
+  low-score detections to the tracks left over by IoU alone (occluded cars score low); a
+  lost-track buffer keeps an unmatched track alive for ``max_lost_s`` so it can be re-found
+  with its id; a new track is shown once it has been matched ``min_hits`` times (one-frame
+  false positives never become tracks).
 
 Position on the road: the box's ground contact point (bottom centre: where the car touches the
 road, which the road-plane homography maps without the height error of the box centre), or the
@@ -33,7 +34,8 @@ import math
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-__all__ = ["Detections", "TrackOut", "Tracker", "TrackerParams", "TRACKER_MODES"]
+__all__ = ["Detections", "TrackOut", "Tracker", "TrackerParams", "TRACKER_MODES",
+           "merge_second_scale"]
 
 TRACKER_MODES = ("paper", "default")
 _BIG = 1e6
@@ -96,6 +98,10 @@ class TrackerParams:
     birth_max_iou: default mode, a confident detection no track took starts a track only if it
         overlaps no track matched in the same frame by this much or more (a second box on a
         vehicle already tracked is not a new vehicle); 1.0 lets every one start a track.
+    max_area_ratio: default mode, first pass: a confident detection whose box is more than this
+        many times the area of a track's predicted box, or less than its 1 / max_area_ratio, is
+        not that track however alike they look (a car's track beside a lorry that appears);
+        inf for no such gate (the tracker before session 14).
     """
 
     mode: str = "default"
@@ -111,6 +117,7 @@ class TrackerParams:
     position_point: str = "contact"
     smooth_point: bool = True
     birth_max_iou: float = 0.5
+    max_area_ratio: float = 4.0
 
     def __post_init__(self) -> None:
         if self.mode not in TRACKER_MODES:
@@ -130,6 +137,8 @@ class TrackerParams:
             raise ValueError(f"max_lost_s must be finite and >= 0, not {self.max_lost_s}")
         if self.min_hits < 1:
             raise ValueError(f"min_hits must be >= 1, not {self.min_hits}")
+        if not self.max_area_ratio >= 1.0:
+            raise ValueError(f"max_area_ratio must be >= 1, not {self.max_area_ratio}")
 
 
 def point_of(box, which: str) -> tuple[float, float]:
@@ -137,6 +146,10 @@ def point_of(box, which: str) -> tuple[float, float]:
     if which == "centre":
         return (0.5 * (x1 + x2), 0.5 * (y1 + y2))
     return (0.5 * (x1 + x2), float(y2))
+
+
+def _area(b: np.ndarray) -> np.ndarray:
+    return np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
 
 
 def iou_xyxy(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -152,6 +165,51 @@ def iou_xyxy(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
     union = area_a[:, None] + area_b[None, :] - inter
     return np.where(union > 0, inter / np.maximum(union, 1e-9), 0.0)
+
+
+def merge_second_scale(first: Detections, second: Detections, min_height_px: float,
+                       min_iou: float = 0.5) -> Detections:
+    """One frame's detections from two runs of the detector at different image sizes, both in
+    the frame's own pixels: the first run's, with the second run's boxes at least
+    min_height_px tall taken in (the second run sees the frame smaller, where a vehicle that
+    fills much of it fits the detector's view). A tall second box overlapping no first box by
+    min_iou is added; one that does overlap replaces the first box it overlaps most if it
+    scores higher (of several second boxes on one first box, the best-scoring). Short second
+    boxes are dropped: at their size the first run, seeing the frame larger, is the better."""
+    if min_height_px < 0 or not 0.0 < min_iou <= 1.0:
+        raise ValueError(f"merge_second_scale: min_height_px {min_height_px} must be >= 0 and "
+                         f"min_iou {min_iou} in (0, 1]")
+    tall = np.flatnonzero(second.boxes[:, 3] - second.boxes[:, 1] >= min_height_px)
+    if not len(tall):
+        return first
+    if not len(first):
+        return Detections(second.boxes[tall].astype(float), second.scores[tall].astype(float),
+                          second.classes[tall].astype(int),
+                          second.embeddings[tall].astype(np.float32))
+    if first.embeddings.shape[1:] != second.embeddings.shape[1:]:
+        raise ValueError(f"merge_second_scale: embeddings of {first.embeddings.shape[1:]} "
+                         f"and {second.embeddings.shape[1:]} values")
+    boxes, scores = first.boxes.astype(float).copy(), first.scores.astype(float).copy()
+    classes, emb = first.classes.copy(), first.embeddings.copy()
+    added = []
+    best: dict[int, int] = {}  # first box -> the best-scoring second box overlapping it
+    overlap = iou_xyxy(second.boxes[tall], first.boxes)
+    for row, i in enumerate(tall):
+        j = int(np.argmax(overlap[row]))
+        if overlap[row, j] < min_iou:
+            added.append(i)
+        elif j not in best or second.scores[i] > second.scores[best[j]]:
+            best[j] = i
+    for j, i in best.items():
+        if second.scores[i] > scores[j]:
+            boxes[j], scores[j] = second.boxes[i], second.scores[i]
+            classes[j], emb[j] = second.classes[i], second.embeddings[i]
+    if added:
+        boxes = np.vstack([boxes, second.boxes[added]])
+        scores = np.concatenate([scores, second.scores[added]])
+        classes = np.concatenate([classes, second.classes[added]])
+        emb = np.vstack([emb, second.embeddings[added]])
+    return Detections(boxes, scores, classes.astype(int), emb.astype(np.float32))
 
 
 class _BoxKalman:
@@ -222,6 +280,7 @@ class TrackerCounters:
     ended_tracks: int = 0
     second_pass_matches: int = 0
     duplicate_births: int = 0  # confident boxes on a vehicle already matched, not a new track
+    area_gated: int = 0  # first-pass pairs cheap enough to match, refused by max_area_ratio
     rejected_frames: int = 0  # frames going back in time or with malformed arrays
 
 
@@ -333,7 +392,16 @@ class Tracker:
             # that happens to overlap an earlier false positive does not confirm it
             tentative = np.array([tr.hits < p.min_hits for tr in self.tracks])
             looks_alike = (1.0 - app) >= p.min_similarity
-            cost = np.where((iou > 0.0) & (looks_alike | ~tentative[None, :]), cost, _BIG)
+            gate = (iou > 0.0) & (looks_alike | ~tentative[None, :])
+            if math.isfinite(p.max_area_ratio):
+                # a box many times the predicted one's area (or a small part of it) is
+                # another vehicle, however alike they look
+                a_det = _area(det.boxes[high])[:, None]
+                a_pred = _area(pred)[None, :]
+                sized = (a_det <= p.max_area_ratio * a_pred) & (a_pred <= p.max_area_ratio * a_det)
+                self.counters.area_gated += int(np.sum(gate & ~sized & (cost <= p.max_cost)))
+                gate &= sized
+            cost = np.where(gate, cost, _BIG)
             rows, cols = linear_sum_assignment(cost)
             for r, c in zip(rows, cols, strict=True):
                 if cost[r, c] <= p.max_cost:

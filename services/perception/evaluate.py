@@ -3,8 +3,9 @@
 Held-out rendered sequences (seeds, camera poses and weather unlike training: the training
 seeds are 1-8 and 1001, its camera jitter at most 6 degrees of yaw; here seeds from 2001, a pole
 moved further and turned more, and a dull, noisier, blurrier day) are rendered by sim/render.py
-with their MOTChallenge ground truth. The trained detector runs once per frame; each tracker
-variant then runs on the same detections:
+with their MOTChallenge ground truth. The trained detector runs once per frame (with
+--second-scale, also on the frame at half the size, as perception.second_scale runs it:
+services/perception/scales.py); each tracker variant then runs on the same detections:
 
 * ``paper``: the paper's association (cosine + Hungarian, new ids for the unmatched), the box
   centre as the vehicle's point;
@@ -45,6 +46,7 @@ from scipy.optimize import linear_sum_assignment
 
 from services.perception.core import Detections, Tracker, TrackerParams, iou_xyxy
 from services.perception.mot import evaluate as mot_evaluate
+from services.perception.scales import add_second_scale_arg
 
 RANGE_M = 150.0
 RANGE_MARGIN_M = 10.0  # a tracker box is outside the evaluated range beyond RANGE_M + this
@@ -269,7 +271,7 @@ def tune(weights: str | None, frames: int, log=print, heavy_share: float = 0.0
 def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
         log=print, *, paper_threshold: float | None = None,
         default_params: dict[str, float] | None = None,
-        heavy_share: float = 0.0) -> dict[str, Any]:
+        heavy_share: float = 0.0, second_scale: float | None = None) -> dict[str, Any]:
     import torch
 
     from rampguide import config
@@ -286,6 +288,11 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
     # the detector runs once at the lowest threshold; each variant's tracker drops what scores
     # below its own low_score
     detector = Detector(weights, score_threshold=min(thresholds.values()))
+    if second_scale is not None:
+        from services.perception.scales import ScaledDetector
+
+        # as the perception service runs it with perception.second_scale
+        detector = ScaledDetector(detector, width_px=None, second_scale_min_height=second_scale)
     geo = geometry(cfg)
     roadmap = RoadMap.from_site(cfg.site, geo)
     fx = heldout_effects()
@@ -341,7 +348,7 @@ def run(weights: str | None, out: Path, frames: int, seeds=HELDOUT_SEEDS,
     payload = {"variants": summary, "seeds": list(seeds), "frames_per_sequence": frames,
                "detect_cpu_ms_median": det_ms, "range_m": RANGE_M,
                "min_visibility": MIN_VISIBILITY, "calibration_seed": CALIBRATION_SEED,
-               "heavy_share": heavy_share}
+               "heavy_share": heavy_share, "second_scale": second_scale}
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(payload, indent=2))
     table = markdown(payload)
@@ -360,6 +367,8 @@ def markdown(payload: dict) -> str:
              f"{payload['min_visibility']:g} visible"
              + (f"; lorries {payload['heavy_share']:.0%} of the mainline"
                 if payload.get("heavy_share") else "")
+             + (f"; the detector at two sizes (second scale {payload['second_scale']:g})"
+                if payload.get("second_scale") is not None else "")
              + ". Detection + embedding "
              f"{payload['detect_cpu_ms_median']:.1f} ms CPU per frame (median, one thread).",
              "", "| tracker | " + " | ".join(c[1] for c in cols) + " |",
@@ -388,6 +397,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--heavy-share", type=float, default=0.0, metavar="S",
                     help="share of mainline vehicles that are lorries in the held-out "
                          "sequences (sim.heavy.share; default 0: the site's fleet, cars only)")
+    add_second_scale_arg(ap)
     args = ap.parse_args(argv)
     from services.perception.train import heavy_share_problem
 
@@ -411,7 +421,7 @@ def main(argv: list[str] | None = None) -> int:
                               "high_score": b["high_score"], "max_cost": b["max_cost"]}
         res = run(args.weights, args.out, args.frames, seeds, log=log,
                   paper_threshold=paper_thr, default_params=default_params,
-                  heavy_share=args.heavy_share)
+                  heavy_share=args.heavy_share, second_scale=args.second_scale)
         if tuned is not None:
             (args.out / "tuning.json").write_text(json.dumps(tuned, indent=1))
     except (OSError, ValueError) as err:

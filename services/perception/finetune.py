@@ -74,6 +74,7 @@ from services.perception.model import (
     load_model,
     save_model,
 )
+from services.perception.scales import ScaledDetector, to_detector_px, upscale_frame
 from services.perception.train import (
     DATA_CACHE,
     ROOT,
@@ -86,9 +87,7 @@ from services.perception.train import (
     pseudo_label_table,
     rehearsal_dataset,
     reversed_cameras_problem,
-    to_detector_px,
     train,
-    upscale_frame,
 )
 
 __all__ = ["FINETUNE", "TRAIN_SHARE", "heldout_scores", "main", "read_clip", "split_index"]
@@ -226,7 +225,7 @@ def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
         gt = to_detector_px(rows[:, 1:5], image.shape[:2], big.shape[:2])
         _count(counts, d, gt, rows[:, 5] > 0.5)
         # The tracker as `rampguide eval footage` and the perception service feed it: the
-        # detections at the tracker's low_score, in the frame's own pixels (footage._Scaled
+        # detections at the tracker's low_score, in the frame's own pixels (footage.ScaledDetector
         # divides by the scale).
         keep = d.scores >= tracker.params.low_score
         s = big.shape[1] / image.shape[1]
@@ -259,17 +258,25 @@ def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
 
 
 def hand_box_scores(weights: Path, frames: Sequence[np.ndarray], hand: HandBoxes,
-                    indices: Sequence[int]) -> dict[str, Any]:
+                    indices: Sequence[int], second_scale_min_height: float | None = None
+                    ) -> dict[str, Any]:
     """The detector against the hand boxes of the given frames (ground truth; their ignore
-    areas 'don't care'): hits, false alarms and misses per IoU and score threshold."""
+    areas 'don't care'): hits, false alarms and misses per IoU and score threshold. With
+    second_scale_min_height, the detector at two sizes, as `eval footage --second-scale` runs
+    it (footage.ScaledDetector; scored in the frame's own pixels)."""
     detector = Detector(weights, score_threshold=min(SWEEP_THRESHOLDS))
+    two = (None if second_scale_min_height is None else
+           ScaledDetector(detector, TRAIN_WIDTH_PX, second_scale_min_height))
     counts = {(iou, thr): [0, 0, 0] for iou in IOUS for thr in SWEEP_THRESHOLDS}
     for k in indices:
         fb = hand.frames[k]
-        big = upscale_frame(frames[k], TRAIN_WIDTH_PX)
-        d = detector.detect(big)
-        gt = to_detector_px(np.vstack([fb.boxes, fb.ignore]).reshape(-1, 4),
-                            frames[k].shape[:2], big.shape[:2])
+        truth = np.vstack([fb.boxes, fb.ignore]).reshape(-1, 4)
+        if two is not None:
+            d, gt = two.detect(frames[k]), truth
+        else:
+            big = upscale_frame(frames[k], TRAIN_WIDTH_PX)
+            d = detector.detect(big)
+            gt = to_detector_px(truth, frames[k].shape[:2], big.shape[:2])
         _count(counts, d, gt, np.arange(len(gt)) < len(fb.boxes))
     return {"frames": list(indices), "boxes": int(sum(len(hand.frames[k].boxes)
                                                      for k in indices)),

@@ -15,8 +15,10 @@ false. --heldout-from F scores the frames from F on as well (a site fine-tune's 
 crossings marked on the left and the tracks' on the right.
 
 The clips are 320x240; the detector was trained on 640x360 renders, so frames are upscaled to
-the training width first (boxes are mapped back). The CCTV clip's text overlay (top left) is
-masked for the pseudo-labels.
+the training width first (boxes are mapped back). --second-scale also runs it on the frame at
+half that width, the clip's own, and takes in its tall boxes (services/perception/scales.py):
+the CCTV clip's lorry is boxed whole there, not at 640. The CCTV clip's text overlay (top
+left) is masked for the pseudo-labels.
 """
 
 from __future__ import annotations
@@ -34,9 +36,9 @@ import numpy as np
 from services.perception import crossings as xing
 from services.perception.bootstrap import BootstrapParams, pseudo_label
 from services.perception.contact_sheet import colour_of, contact_sheet
-from services.perception.core import Detections, Tracker, TrackerParams
+from services.perception.core import Tracker, TrackerParams
+from services.perception.scales import SITE_WIDTH_PX, ScaledDetector, add_second_scale_arg
 from services.perception.sources import open_source
-from services.perception.train import SITE_WIDTH_PX, upscale_frame
 
 VIDEO = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "video"
 CLIPS = {
@@ -47,20 +49,6 @@ TRAIN_WIDTH_PX = SITE_WIDTH_PX  # the width the detector sees a real clip at
 MIN_CROSSING_FRAMES = 15  # a track this long is a vehicle seen crossing (0.6 s at 25 fps)
 
 
-class _Scaled:
-    """Runs a detector on a frame upscaled to the training width; boxes back in frame pixels."""
-
-    def __init__(self, detector, width_px: int = TRAIN_WIDTH_PX) -> None:
-        self.detector = detector
-        self.width_px = width_px
-
-    def detect(self, image: np.ndarray):
-        s = self.width_px / image.shape[1]
-        d = self.detector.detect(upscale_frame(image, self.width_px))
-        return Detections(np.asarray(d.boxes, dtype=float) / s, np.asarray(d.scores, float),
-                          np.asarray(d.classes, int), np.asarray(d.embeddings, np.float32))
-
-
 def _track_lengths(rows: dict[int, list]) -> Counter:
     """Track id -> frames it is in, from frame -> [(track id, ...)] rows."""
     return Counter(r[0] for rs in rows.values() for r in rs)
@@ -69,12 +57,14 @@ def _track_lengths(rows: dict[int, list]) -> Counter:
 def run_clip(path: Path, detector, mask=(), fps: float | None = None,
              sheet: Path | None = None, sheet_frames: int = 12,
              reference: xing.Reference | None = None, heldout_from: int | None = None,
-             scans: Path | None = None, pseudo_labels: bool = True) -> dict:
+             scans: Path | None = None, pseudo_labels: bool = True,
+             second_scale_min_height: float | None = None) -> dict:
     """The tracker over a clip: track counts and lengths; with pseudo_labels, the
     pseudo-labeller's own count beside them (an independent count); the count-line scores where
-    a reference is given; the contact sheet and the line scans where asked for."""
+    a reference is given; the contact sheet and the line scans where asked for. With
+    second_scale_min_height, the detector runs at two sizes (ScaledDetector)."""
+    det = ScaledDetector(detector, second_scale_min_height=second_scale_min_height)
     src = open_source(str(path), fps=fps)
-    det = _Scaled(detector)
     tracker = Tracker(TrackerParams())
     frames: list[np.ndarray] = []
     rows: dict[int, list] = {}
@@ -98,6 +88,7 @@ def run_clip(path: Path, detector, mask=(), fps: float | None = None,
         "boxes_per_frame": float(np.mean([len(v) for v in rows.values()])) if rows else 0.0,
         "cpu_ms_per_frame_median": float(np.median(cpu) * 1e3) if cpu else 0.0,
         "source_counters": src.counters.__dict__,
+        "second_scale_min_height": second_scale_min_height,
     }
     if pseudo_labels:
         pl = pseudo_label(iter(frames), BootstrapParams(mask_boxes=tuple(mask)), fps=src.fps)
@@ -229,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="draw each count line's scan with the counted and tracked crossings")
     ap.add_argument("--clip", action="append", default=None, choices=sorted(CLIPS),
                     help="run only this clip (repeatable; default all)")
+    add_second_scale_arg(ap)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     try:
@@ -255,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             r = run_clip(path, detector, spec["mask"], spec["fps"],
                          sheet=args.out / f"{path.stem}_sheet.png", reference=ref,
-                         heldout_from=args.heldout_from, scans=args.line_scans)
+                         heldout_from=args.heldout_from, scans=args.line_scans,
+                         second_scale_min_height=args.second_scale)
         except ValueError as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
@@ -264,7 +257,9 @@ def main(argv: list[str] | None = None) -> int:
               f"at least {MIN_CROSSING_FRAMES} frames), median length "
               f"{r['track_length_median_frames']:.0f} frames, {r['boxes_per_frame']:.1f} boxes "
               f"per frame; pseudo-labels {r['pseudo_label_tracks']} tracks; "
-              f"{r['cpu_ms_per_frame_median']:.1f} ms CPU per frame; sheet {r['contact_sheet']}")
+              f"{r['cpu_ms_per_frame_median']:.1f} ms CPU per frame"
+              f"{' (two sizes)' if args.second_scale is not None else ''}; "
+              f"sheet {r['contact_sheet']}")
         if "count_lines" in r:
             c = r["count_lines"]
             print(f"  count lines, whole clip (hand-counted, {c['reference']}): "

@@ -35,6 +35,7 @@ def build_pipeline(cfg: config.Config, weights: str | None, tracker_mode: str | 
     from services.perception.model import Detector
     from services.perception.pipeline import CameraPipeline
     from services.perception.roadmap import RoadMap
+    from services.perception.scales import ScaledDetector
     from services.perception.stabilize import Stabilizer
     from sim.arm import geometry
 
@@ -45,6 +46,9 @@ def build_pipeline(cfg: config.Config, weights: str | None, tracker_mode: str | 
     params = TrackerParams(mode=mode, position_point=p["perception.position_point"])
     # the detector runs at the tracker's lowest score: below it a box is no detection
     detector = Detector(weights, score_threshold=params.low_score)
+    if p["perception.second_scale"] > 0:
+        detector = ScaledDetector(detector, width_px=None,
+                                  second_scale_min_height=p["perception.second_scale"])
     tracker = Tracker(params)
     roadmap = RoadMap.from_site(cfg.site, geometry(cfg))
     return setup, fit, CameraPipeline(setup.camera_id, detector, tracker, fit.road_from_image,

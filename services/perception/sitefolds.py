@@ -23,8 +23,9 @@ pseudo-labels alone; `--boxes FILE` for other ones); each fold's held-out part a
 out the hand frames there, as they do the rest.
 
 The initial weights (--init, by default the committed rendered-only ones) are scored on the same
-parts for comparison. Written to --out: fold-K/ (each fold's weights and site.json), folds.json
-and folds.md.
+parts for comparison. --second-scale scores every fold with the detector at two sizes (as `eval
+footage --second-scale`); it changes no training, so --reuse re-scores folds already there.
+Written to --out: fold-K/ (each fold's weights and site.json), folds.json and folds.md.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from services.perception import crossings as xing
 from services.perception.footage import CLIPS, run_clip
 from services.perception.handboxes import HandBoxError, load_hand_boxes
 from services.perception.model import SCORE_THRESHOLD, WEIGHTS_DIR, WEIGHTS_FILE
+from services.perception.scales import add_second_scale_arg
 from services.perception.train import (
     DATA_CACHE,
     POSITIVE_MIN_KEPT,
@@ -156,8 +158,10 @@ def _absolute_other_clips(extra: list[str]) -> list[str]:
 
 
 def _score_weights(weights: Path, clip: Path, ref: xing.Reference,
-                   windows: list[tuple[int, int]]) -> list[dict[str, Any]]:
-    """The tracker on the whole clip with these weights, scored on each window."""
+                   windows: list[tuple[int, int]],
+                   second_scale_min_height: float | None = None) -> list[dict[str, Any]]:
+    """The tracker on the whole clip with these weights, scored on each window (with
+    second_scale_min_height, the detector at two sizes: footage.ScaledDetector)."""
     import torch
 
     from services.perception.core import TrackerParams
@@ -167,7 +171,7 @@ def _score_weights(weights: Path, clip: Path, ref: xing.Reference,
     spec = CLIPS.get(clip.name, {})
     detector = Detector(weights, score_threshold=TrackerParams().low_score)
     r = run_clip(clip, detector, spec.get("mask", ()), spec.get("fps"), reference=ref,
-                 pseudo_labels=False)
+                 pseudo_labels=False, second_scale_min_height=second_scale_min_height)
     got = r["count_lines"]["crossings"]
     return [xing.score(ref, got, frames=r["frames"], window=w) for w in windows]
 
@@ -246,6 +250,7 @@ def main(argv: list[str] | None = None) -> int:
                          "and only score "
                          "them (after a change to the count reference, say); others are "
                          "fine-tuned again")
+    add_second_scale_arg(ap)  # how the folds are scored, not trained: not passed on
     args, extra = ap.parse_known_args(argv)
     clip: Path = args.clip.resolve()
     if not clip.is_file():
@@ -382,20 +387,24 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr, flush=True)
 
     def fold_score(i: int) -> dict[str, Any]:
-        return _score_weights(out / f"fold-{i}" / WEIGHTS_FILE, clip, ref, [windows[i]])[0]
+        return _score_weights(out / f"fold-{i}" / WEIGHTS_FILE, clip, ref, [windows[i]],
+                              args.second_scale)[0]
 
     with ThreadPoolExecutor(args.jobs) as pool:
         tuned = list(pool.map(fold_score, range(args.folds)))
-    initial = _score_weights(init, clip, ref, windows)
+    initial = _score_weights(init, clip, ref, windows, args.second_scale)
     in_window = [[k for k in (hand.frames if hand else {}) if a <= k <= b] for a, b in windows]
-    hand_tuned = [hand_box_scores(out / f"fold-{i}" / WEIGHTS_FILE, frames, hand, ks)
+    hand_tuned = [hand_box_scores(out / f"fold-{i}" / WEIGHTS_FILE, frames, hand, ks,
+                                  args.second_scale)
                   for i, ks in enumerate(in_window) if ks]
-    hand_initial = [hand_box_scores(init, frames, hand, ks) for ks in in_window if ks]
+    hand_initial = [hand_box_scores(init, frames, hand, ks, args.second_scale)
+                    for ks in in_window if ks]
     result = {
         "command": "rampguide eval site-folds " + " ".join(argv if argv is not None
                                                           else sys.argv[1:]),
         "clip": str(clip), "reference": ref.source, "windows": windows,
         "buffer_frames": args.buffer_frames, "init": str(init),
+        "second_scale_min_height": args.second_scale,
         "folds": [{"window": list(w), "fine_tuned": s, "initial": s0}
                   for w, s, s0 in zip(windows, tuned, initial, strict=True)],
         "fine_tuned": add_scores(tuned), "initial": add_scores(initial),
@@ -414,6 +423,10 @@ def main(argv: list[str] | None = None) -> int:
     rows.append(_line("**all folds, fine-tuned (held out)**", result["fine_tuned"]))
     rows.append(_line(f"all folds, initial weights ({args.init.name})", result["initial"]))
     table = head + "\n" + "\n".join(rows) + "\n"
+    if args.second_scale is not None:
+        table = (f"Scored with the detector at two sizes (--second-scale "
+                 f"{args.second_scale:g}: the frame also at half the width, its boxes at least "
+                 f"{args.second_scale:g} of the frame's height tall taken in).\n\n" + table)
     if hand_tuned:
         tot = result["hand_boxes"]
         table += (f"\nThe detector (score {SCORE_THRESHOLD:g}) against the hand boxes of the "

@@ -69,6 +69,7 @@ from services.perception.model import (
     load_model,
     save_model,
 )
+from services.perception.scales import SITE_WIDTH_PX, to_detector_px, upscale_frame
 
 __all__ = [
     "DataConfig",
@@ -110,8 +111,6 @@ EVAL_IOU = 0.5
 DONT_CARE_IOU = 0.25
 
 LABEL_COLUMNS = ("frame", "id", "x1", "y1", "x2", "y2", "visibility", "in_image")
-# Width the detector sees a real clip at (services/perception/footage.py upscales to this).
-SITE_WIDTH_PX = 640
 # Ids of hand-boxed vehicles in the training table (Dataset.from_pseudo_labels): apart from the
 # pseudo-labels' track ids, and per frame (a hand id names a vehicle in its frame alone).
 HAND_ID_BASE = 10**9
@@ -374,26 +373,6 @@ class Dataset:
     def load(cls, folder: Path) -> Dataset:
         meta = np.load(folder / "labels.npz")
         return cls(np.load(folder / "frames.npy", mmap_mode="r"), meta["labels"], meta["pairs"])
-
-
-def upscale_frame(image: np.ndarray, width_px: int = SITE_WIDTH_PX) -> np.ndarray:
-    """A frame resized to width_px wide, aspect kept (bilinear), as footage.py feeds the
-    detector."""
-    h, w = image.shape[:2]
-    if w == width_px:
-        return np.ascontiguousarray(image)
-    size = (width_px, int(round(h * width_px / w)))
-    return cv2.resize(image, size, interpolation=cv2.INTER_LINEAR)
-
-
-def to_detector_px(boxes: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int]
-                   ) -> np.ndarray:
-    """x1, y1, x2, y2 boxes from a frame of src_hw pixels to the same frame resized to dst_hw
-    (pixel-centre convention of camera.py, as cv2.resize maps pixels: u' + 0.5 = (u + 0.5) s)."""
-    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    sx, sy = dst_hw[1] / src_hw[1], dst_hw[0] / src_hw[0]
-    scale = np.array([sx, sy, sx, sy])
-    return (b + 0.5) * scale - 0.5
 
 
 def pseudo_label_table(boxes: Mapping[int, Sequence[Sequence[float]]], n_frames: int | None = None
