@@ -289,7 +289,7 @@ PARAM_KEYS: tuple[Key, ...] = (
     Key("perception.second_scale", float,
         "0: the detector sees each frame at its own size only; a share of the frame's height: "
         "it also sees the frame at half the size, and its boxes at least that tall are taken in "
-        "(vehicles that fill much of a low pole's view; services/perception/footage.py)", 0, 1),
+        "(vehicles that fill much of a low pole's view; services/perception/scales.py)", 0, 1),
     # The RSU gateway (services/rsu_gateway, docs/LIVE.md and docs/OBU_PROTOCOL.md)
     Key("rsu_gateway.clock", str,
         "the gateway's clock for the radio: 'wall' on a real site; 'sim' follows the twin's "

@@ -422,7 +422,7 @@ def test_near_cameras_change_the_cache_key_and_leave_the_site_camera_first(monke
 
 def test_a_lorry_filling_a_near_cameras_view_is_boxed_whole_only_at_two_sizes():
     """At the frame's full size the committed detector boxes pieces of a lorry 25-30 m from a
-    low pole; run also at half the size (footage.ScaledDetector's second scale), it boxes the
+    low pole; run also at half the size (scales.ScaledDetector's second scale), it boxes the
     whole lorry, in the frame's own pixels."""
     from rampguide import config
     from services.perception.camera import CameraSetup

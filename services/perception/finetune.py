@@ -225,7 +225,7 @@ def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
         gt = to_detector_px(rows[:, 1:5], image.shape[:2], big.shape[:2])
         _count(counts, d, gt, rows[:, 5] > 0.5)
         # The tracker as `rampguide eval footage` and the perception service feed it: the
-        # detections at the tracker's low_score, in the frame's own pixels (footage.ScaledDetector
+        # detections at the tracker's low_score, in the frame's own pixels (scales.ScaledDetector
         # divides by the scale).
         keep = d.scores >= tracker.params.low_score
         s = big.shape[1] / image.shape[1]
@@ -263,7 +263,7 @@ def hand_box_scores(weights: Path, frames: Sequence[np.ndarray], hand: HandBoxes
     """The detector against the hand boxes of the given frames (ground truth; their ignore
     areas 'don't care'): hits, false alarms and misses per IoU and score threshold. With
     second_scale_min_height, the detector at two sizes, as `eval footage --second-scale` runs
-    it (footage.ScaledDetector; scored in the frame's own pixels)."""
+    it (scales.ScaledDetector; scored in the frame's own pixels)."""
     detector = Detector(weights, score_threshold=min(SWEEP_THRESHOLDS))
     two = (None if second_scale_min_height is None else
            ScaledDetector(detector, TRAIN_WIDTH_PX, second_scale_min_height))

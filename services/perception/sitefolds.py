@@ -161,7 +161,7 @@ def _score_weights(weights: Path, clip: Path, ref: xing.Reference,
                    windows: list[tuple[int, int]],
                    second_scale_min_height: float | None = None) -> list[dict[str, Any]]:
     """The tracker on the whole clip with these weights, scored on each window (with
-    second_scale_min_height, the detector at two sizes: footage.ScaledDetector)."""
+    second_scale_min_height, the detector at two sizes: scales.ScaledDetector)."""
     import torch
 
     from services.perception.core import TrackerParams
