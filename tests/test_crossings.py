@@ -259,8 +259,11 @@ def test_a_malformed_reference_is_reported_and_the_clip_still_runs(tmp_path, mon
     monkeypatch.setattr(xing, "REFERENCE_DIR", refs)
     out = tmp_path / "out"
     code = footage.main(["--video-dir", str(videos), "--clip", CCTV, "--out", str(out)])
-    err = capsys.readouterr().err
+    printed = capsys.readouterr()
+    err = printed.err
     assert code == 2
+    # without --weights the rendered-only weights run, and it says how a site is brought up
+    assert "rendered frames only" in printed.out and "train site" in printed.out
     assert "frames must be an integer" in err and "runs without count lines" in err
     report = json.loads((out / "footage.json").read_text())
     assert len(report["bad_references"]) == 1 and str(refs) in report["bad_references"][0]

@@ -454,3 +454,34 @@ def test_a_lorry_filling_a_near_cameras_view_is_boxed_whole_only_at_two_sizes():
         car = int(np.argmax(iou_xyxy(truth["h1.0"], one.boxes)[0]))
         assert iou_xyxy(truth["h1.0"], one.boxes[car:car + 1])[0, 0] >= 0.5
         assert any(np.allclose(one.boxes[car], b) for b in two.boxes)
+
+
+def test_boxes_found_on_an_upscaled_frame_come_back_by_the_inverse_of_the_truths_mapping():
+    """A clip narrower than the detector's width is upscaled for it; its boxes come back to
+    the clip's pixels by the exact inverse of to_detector_px (the pixel-centre convention the
+    detector decodes in and its training boxes were mapped by), not by a plain division, which
+    is a quarter of a pixel off at twice the size. At the frame's own width nothing moves."""
+    from rampguide import config
+    from services.perception.camera import CameraSetup
+    from services.perception.model import Detector
+    from services.perception.scales import ScaledDetector, to_detector_px, upscale_frame
+    from sim.render import Effects, Renderer, RenderVehicle, RoadScene
+
+    cfg = config.load()
+    cam = CameraSetup.from_site_values(cfg.site_values).camera
+    r = Renderer(cam, RoadScene.from_site(cfg.site), effects=Effects.none(), supersample=1)
+    full = r.render([RenderVehicle("c0", cam.x_m + 40.0, -1.75, 0.0, 25.0),
+                     RenderVehicle("c1", cam.x_m + 60.0, -5.25, 0.0, 25.0)]).image
+    image = upscale_frame(full, full.shape[1] // 2)  # a clip half the detector's width
+    det = Detector(score_threshold=0.2)
+    big = upscale_frame(image, 2 * image.shape[1])
+    raw = det.detect(big)
+    assert len(raw.scores) > 0
+    got = ScaledDetector(det, width_px=big.shape[1]).detect(image)
+    want = to_detector_px(raw.boxes, big.shape[:2], image.shape[:2])
+    np.testing.assert_allclose(got.boxes, want, atol=1e-4)
+    np.testing.assert_allclose(to_detector_px(got.boxes, image.shape[:2], big.shape[:2]),
+                               raw.boxes, atol=1e-4)
+    assert np.abs(got.boxes - raw.boxes / 2.0).max() == pytest.approx(0.25, abs=1e-4)
+    same = ScaledDetector(det, width_px=None).detect(big)
+    np.testing.assert_array_equal(same.boxes, raw.boxes)

@@ -74,7 +74,7 @@ from services.perception.model import (
     load_model,
     save_model,
 )
-from services.perception.scales import ScaledDetector, to_detector_px, upscale_frame
+from services.perception.scales import ScaledDetector
 from services.perception.train import (
     DATA_CACHE,
     ROOT,
@@ -208,7 +208,7 @@ def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
     from services.perception.core import Detections, Tracker, TrackerParams
 
     lowest = min(SWEEP_THRESHOLDS)
-    detector = Detector(weights, score_threshold=lowest)
+    detector = ScaledDetector(Detector(weights, score_threshold=lowest), TRAIN_WIDTH_PX)
     tracker = Tracker(TrackerParams())
     counts = {(iou, thr): [0, 0, 0] for iou in IOUS for thr in SWEEP_THRESHOLDS}
     lengths: dict[int, int] = {}
@@ -216,21 +216,15 @@ def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
     cpu = []
     end = len(frames) if last is None else last + 1
     for k in range(first, end):
-        image = frames[k]
-        big = upscale_frame(image, TRAIN_WIDTH_PX)
         c0 = time.process_time()
-        d = detector.detect(big)
+        d = detector.detect(frames[k])  # in the frame's own pixels, as eval footage runs it
         cpu.append(time.process_time() - c0)
         rows = table.get(k, np.zeros((0, 6)))
-        gt = to_detector_px(rows[:, 1:5], image.shape[:2], big.shape[:2])
-        _count(counts, d, gt, rows[:, 5] > 0.5)
-        # The tracker as `rampguide eval footage` and the perception service feed it: the
-        # detections at the tracker's low_score, in the frame's own pixels (scales.ScaledDetector
-        # divides by the scale).
+        _count(counts, d, rows[:, 1:5], rows[:, 5] > 0.5)
+        # the tracker as `rampguide eval footage` and the perception service feed it: the
+        # detections at the tracker's low_score
         keep = d.scores >= tracker.params.low_score
-        s = big.shape[1] / image.shape[1]
-        det = Detections(d.boxes[keep].astype(float) / s, d.scores[keep].astype(float),
-                         d.classes[keep].astype(int), d.embeddings[keep])
+        det = Detections(d.boxes[keep], d.scores[keep], d.classes[keep], d.embeddings[keep])
         outs = tracker.update(det, k / fps)
         boxes_seen += len(outs)
         for o in outs:
@@ -264,20 +258,13 @@ def hand_box_scores(weights: Path, frames: Sequence[np.ndarray], hand: HandBoxes
     areas 'don't care'): hits, false alarms and misses per IoU and score threshold. With
     second_scale_min_height, the detector at two sizes, as `eval footage --second-scale` runs
     it (scales.ScaledDetector; scored in the frame's own pixels)."""
-    detector = Detector(weights, score_threshold=min(SWEEP_THRESHOLDS))
-    two = (None if second_scale_min_height is None else
-           ScaledDetector(detector, TRAIN_WIDTH_PX, second_scale_min_height))
+    detector = ScaledDetector(Detector(weights, score_threshold=min(SWEEP_THRESHOLDS)),
+                              TRAIN_WIDTH_PX, second_scale_min_height)
     counts = {(iou, thr): [0, 0, 0] for iou in IOUS for thr in SWEEP_THRESHOLDS}
     for k in indices:
         fb = hand.frames[k]
         truth = np.vstack([fb.boxes, fb.ignore]).reshape(-1, 4)
-        if two is not None:
-            d, gt = two.detect(frames[k]), truth
-        else:
-            big = upscale_frame(frames[k], TRAIN_WIDTH_PX)
-            d = detector.detect(big)
-            gt = to_detector_px(truth, frames[k].shape[:2], big.shape[:2])
-        _count(counts, d, gt, np.arange(len(gt)) < len(fb.boxes))
+        _count(counts, detector.detect(frames[k]), truth, np.arange(len(truth)) < len(fb.boxes))
     return {"frames": list(indices), "boxes": int(sum(len(hand.frames[k].boxes)
                                                      for k in indices)),
             **_scores(counts)}

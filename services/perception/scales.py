@@ -67,10 +67,13 @@ class ScaledDetector:
 
     def detect(self, image: np.ndarray):
         width = image.shape[1] if self.width_px is None else self.width_px
-        s = width / image.shape[1]
-        d = self.detector.detect(upscale_frame(image, width))
-        first = Detections(np.asarray(d.boxes, dtype=float) / s, np.asarray(d.scores, float),
-                           np.asarray(d.classes, int), np.asarray(d.embeddings, np.float32))
+        big = upscale_frame(image, width)
+        d = Detections.of(self.detector.detect(big))
+        # back to the frame's pixels by the inverse of the mapping the training boxes went
+        # through (the detector decodes boxes in the pixel-centre convention)
+        back = (d.boxes if big.shape[:2] == image.shape[:2] else
+                to_detector_px(d.boxes, big.shape[:2], image.shape[:2]))
+        first = Detections(back, d.scores, d.classes, d.embeddings)
         if self.second_scale_min_height is None:
             return first
         small = upscale_frame(image, width // 2)
