@@ -485,3 +485,20 @@ def test_boxes_found_on_an_upscaled_frame_come_back_by_the_inverse_of_the_truths
     assert np.abs(got.boxes - raw.boxes / 2.0).max() == pytest.approx(0.25, abs=1e-4)
     same = ScaledDetector(det, width_px=None).detect(big)
     np.testing.assert_array_equal(same.boxes, raw.boxes)
+
+
+@pytest.mark.parametrize("src_hw, dst_hw", [((240, 320), (480, 640)), ((288, 352), (524, 640)),
+                                            ((720, 1280), (360, 640)), ((239, 321), (478, 640))])
+def test_the_mapping_of_boxes_between_frame_sizes_has_an_exact_inverse(src_hw, dst_hw):
+    """to_detector_px maps boxes to a resized frame and, with the sizes swapped, back (each
+    axis by its own scale, up or down, as ScaledDetector maps detections back)."""
+    from services.perception.scales import to_detector_px
+
+    boxes = np.array([[-0.5, -0.5, 40.0, 30.0], [10.2, 50.7, 99.9, 120.1],
+                      [src_hw[1] - 20.0, src_hw[0] - 10.0, src_hw[1] - 0.5, src_hw[0] - 0.5]])
+    there = to_detector_px(boxes, src_hw, dst_hw)
+    # the frame's corners go to the resized frame's corners (pixel-centre convention)
+    assert there[0, :2] == pytest.approx([-0.5, -0.5])
+    assert there[2, 2:] == pytest.approx([dst_hw[1] - 0.5, dst_hw[0] - 0.5])
+    np.testing.assert_allclose(to_detector_px(there, dst_hw, src_hw), boxes, atol=1e-9)
+    assert to_detector_px(np.zeros((0, 4)), src_hw, dst_hw).shape == (0, 4)

@@ -216,8 +216,10 @@ def heldout_scores(weights: Path, frames: Sequence[np.ndarray],
     cpu = []
     end = len(frames) if last is None else last + 1
     for k in range(first, end):
+        # in the frame's own pixels, as eval footage runs it (so the CPU time holds the
+        # upscaling too, as there; before session 15 it was the detector's alone)
         c0 = time.process_time()
-        d = detector.detect(frames[k])  # in the frame's own pixels, as eval footage runs it
+        d = detector.detect(frames[k])
         cpu.append(time.process_time() - c0)
         rows = table.get(k, np.zeros((0, 6)))
         _count(counts, d, rows[:, 1:5], rows[:, 5] > 0.5)
@@ -255,9 +257,9 @@ def hand_box_scores(weights: Path, frames: Sequence[np.ndarray], hand: HandBoxes
                     indices: Sequence[int], second_scale_min_height: float | None = None
                     ) -> dict[str, Any]:
     """The detector against the hand boxes of the given frames (ground truth; their ignore
-    areas 'don't care'): hits, false alarms and misses per IoU and score threshold. With
-    second_scale_min_height, the detector at two sizes, as `eval footage --second-scale` runs
-    it (scales.ScaledDetector; scored in the frame's own pixels)."""
+    areas 'don't care'): hits, false alarms and misses per IoU and score threshold, in the
+    frame's own pixels, the detector run as `eval footage` runs it (scales.ScaledDetector;
+    with second_scale_min_height at two sizes, as `--second-scale`)."""
     detector = ScaledDetector(Detector(weights, score_threshold=min(SWEEP_THRESHOLDS)),
                               TRAIN_WIDTH_PX, second_scale_min_height)
     counts = {(iou, thr): [0, 0, 0] for iou in IOUS for thr in SWEEP_THRESHOLDS}

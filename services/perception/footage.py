@@ -232,9 +232,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.weights is None:
         print("weights: the committed ones, trained on rendered frames only. A real camera is "
               "brought up with its own fine-tune first (`rampguide train site --clip VIDEO`, "
-              "then --weights DIR/perception.pt; docs/PERCEPTION.md, 'Real highway video'): "
-              "cross-fitted on the CCTV clip, 35 of its 36 vehicles on one track, against 17 "
-              "with these weights.")
+              "then --weights DIR/perception.pt; docs/PERCEPTION.md, 'Real highway video', "
+              "says what it gains on the CCTV clip).")
     results = []
     bad_references: list[str] = []
     for name in args.clip or CLIPS:
