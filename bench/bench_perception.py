@@ -15,7 +15,9 @@ not trained on, so the detection count per frame is realistic (it sets DNN2's wo
   AVX-512 BF16 or AMX, and it changes the scores a little: reported as the largest score
   difference and the detection count against the anchor);
 - two sizes: the default path also run on the frame at half the size, its tall boxes taken in
-  (services/perception/scales.py, the perception.second_scale option; slower by design).
+  (services/perception/scales.py, the perception.second_scale option; slower by design);
+- the second size alone: the default path on the frame resized to half its width (the extra
+  run of two sizes, resizing included, without the merge: its share of the two-size cost).
 
 Each variant's time is the median over all frames of all repeats of the wall time of detect(),
 after a warm-up; 'assoc' adds the cosine-similarity Hungarian assignment to the previous frame
@@ -44,7 +46,7 @@ from services.perception.model import (
     PerceptionModel,
     load_model,
 )
-from services.perception.scales import SECOND_SCALE_MIN_HEIGHT, ScaledDetector
+from services.perception.scales import SECOND_SCALE_MIN_HEIGHT, ScaledDetector, upscale_frame
 
 
 class _EagerUnfolded:
@@ -59,6 +61,16 @@ class _EagerUnfolded:
         boxes, scores, classes, emb = self.model(torch.from_numpy(frame_bgr),
                                                  self.score_threshold)
         return Detections(boxes.numpy(), scores.numpy(), classes.numpy(), emb.numpy())
+
+
+class _HalfSize:
+    """detect() on the frame resized to half its width: the second size's run alone."""
+
+    def __init__(self, detector: Detector) -> None:
+        self.detector = detector
+
+    def detect(self, frame_bgr: np.ndarray) -> Detections:
+        return self.detector.detect(upscale_frame(frame_bgr, frame_bgr.shape[1] // 2))
 
 
 def associate(prev: np.ndarray, cur: np.ndarray) -> int:
@@ -156,6 +168,8 @@ def main(argv: list[str] | None = None) -> int:
         "fp32 folded, two sizes (second_scale 0.25)": lambda: ScaledDetector(
             Detector(score_threshold=thr), width_px=None,
             second_scale_min_height=SECOND_SCALE_MIN_HEIGHT),
+        "fp32 folded, the second size alone (half the width)": lambda: _HalfSize(
+            Detector(score_threshold=thr)),
     }
     print(f"{len(frames)} frames 640x360 (seed {args.seed}), {args.repeats} repeats, 1 thread, "
           f"torch {torch.__version__}, CPU capability "
