@@ -65,22 +65,22 @@ class ScaledDetector:
         self.width_px = width_px
         self.second_scale_min_height = second_scale_min_height
 
+    def _at(self, image: np.ndarray, width: int) -> Detections:
+        """The detector on the frame resized to width px wide, its boxes back in the frame's
+        pixels by the inverse of the mapping the training boxes went through (the detector
+        decodes boxes in the pixel-centre convention; at the frame's own width the identity,
+        exactly, for the detector's float32 boxes)."""
+        sized = upscale_frame(image, width)
+        d = Detections.of(self.detector.detect(sized))
+        return Detections(to_detector_px(d.boxes, sized.shape[:2], image.shape[:2]), d.scores,
+                          d.classes, d.embeddings)
+
     def detect(self, image: np.ndarray):
         width = image.shape[1] if self.width_px is None else self.width_px
-        big = upscale_frame(image, width)
-        d = Detections.of(self.detector.detect(big))
-        # back to the frame's pixels by the inverse of the mapping the training boxes went
-        # through (the detector decodes boxes in the pixel-centre convention)
-        back = (d.boxes if big.shape[:2] == image.shape[:2] else
-                to_detector_px(d.boxes, big.shape[:2], image.shape[:2]))
-        first = Detections(back, d.scores, d.classes, d.embeddings)
+        first = self._at(image, width)
         if self.second_scale_min_height is None:
             return first
-        small = upscale_frame(image, width // 2)
-        e = Detections.of(self.detector.detect(small))
-        back = to_detector_px(e.boxes, small.shape[:2], image.shape[:2])
-        second = Detections(back, e.scores, e.classes, e.embeddings)
-        return merge_second_scale(first, second,
+        return merge_second_scale(first, self._at(image, width // 2),
                                   self.second_scale_min_height * image.shape[0])
 
 
