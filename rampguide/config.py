@@ -162,7 +162,7 @@ SITE_KEYS: tuple[Key, ...] = (
         100000),
 )
 
-GUIDANCE_MODES = ("paper", "all", "gap")
+GUIDANCE_MODES = ("paper", "all", "gap", "plan")
 
 PARAM_KEYS: tuple[Key, ...] = (
     Key("guidance.mode", str, "named guidance algorithm", choices=GUIDANCE_MODES),
@@ -200,6 +200,48 @@ PARAM_KEYS: tuple[Key, ...] = (
         "mode gap: margin in standard deviations of the estimated gap length (a new gap must "
         "fit with k of them to spare, a chosen one is kept until it is k of them short); 0: "
         "the estimates are taken as exact", 0, 10),
+    Key("guidance.plan.window_m", float,
+        "mode plan: ramp vehicles this close to the gore are planned (clipped to R1 + R2: the "
+        "ramp's entry), m", 10, 5000),
+    Key("guidance.plan.merge_station_m", float,
+        "mode plan: the first merge point planned, m into R3", 0, 1000),
+    Key("guidance.plan.merge_step_m", float, "mode plan: further merge points this far apart, m",
+        1, 500),
+    Key("guidance.plan.merge_points", int, "mode plan: merge points tried per slot", 1, 10),
+    Key("guidance.plan.end_margin_m", float,
+        "mode plan: no merge is planned in the last this many metres of R3, m", 0, 500),
+    Key("guidance.plan.delay_weight", float,
+        "mode plan: cost of one second of delay against the integral of a^2 (m^2/s^3)", 0, 1000),
+    Key("guidance.plan.tight_weight", float,
+        "mode plan: cost of a slot entered at the drivers' accepted gap, short of the "
+        "comfortable spacing (units of the integral of a^2)", 0, 10000),
+    Key("guidance.plan.comfort_gap_s", float,
+        "mode plan: time gap a merging car leaves ahead and behind it for no one to brake, s",
+        0, 5),
+    Key("guidance.plan.switch_cost", float,
+        "mode plan: a slot planned last cycle costs this much less (keeps plans steady)",
+        0, 1000),
+    Key("guidance.plan.max_delay_s", float,
+        "mode plan: slots reached more than this after the vehicle's natural arrival are not "
+        "considered, s", 1, 120),
+    Key("guidance.plan.accel_sd_mps2", float,
+        "mode plan: spread of mainline accelerations over a prediction, m/s^2 (the predicted "
+        "position's uncertainty grows as 0.5 sd t^2)", 0, 5),
+    Key("guidance.plan.sigma_k", float,
+        "mode plan: slots must fit with this many predicted standard deviations to spare", 0, 10),
+    Key("guidance.plan.driver.accel_mps2", float,
+        "mode plan, the drivers as planned for: natural acceleration, m/s^2 (SUMO vType accel)",
+        0.1, 10),
+    Key("guidance.plan.driver.decel_mps2", float,
+        "mode plan, the drivers: deceleration in their secure gap, m/s^2 (SUMO vType decel)",
+        0.1, 10),
+    Key("guidance.plan.driver.tau_s", float,
+        "mode plan, the drivers: headway in their secure gap, s (SUMO vType tau)", 0.1, 5),
+    Key("guidance.plan.driver.min_gap_m", float,
+        "mode plan, the drivers: standstill gap, m (SUMO vType minGap)", 0, 10),
+    Key("guidance.plan.driver.assertive", float,
+        "mode plan, the ramp drivers' gap acceptance: the secure gap is divided by this "
+        "(SUMO lcAssertive; the simulation's is sim.ramp.lc_assertive)", 0.1, 10),
     Key("sim.step_s", float, "SUMO step length, s", 0.05, 1),
     Key("sim.warmup_s", float, "simulated time before the measured window, s", 0, 3600),
     Key("sim.window_s", float,

@@ -271,8 +271,16 @@ def test_any_valid_snapshot_gives_bounded_advice_for_equipped_ramp_vehicles(snap
     by_id = {v.vehicle_id: v for v in snap}
     for a in g.advice:
         v = by_id[a.vehicle_id]
-        assert v.equipped and v.part in (Part.R2, Part.R3)
-        assert 0.0 <= a.speed_mps <= p.idm.v_max_mps + 1e-9
-        assert math.isfinite(a.accel_mps2) and -9.0 - 1e-9 <= a.accel_mps2 <= p.idm.a_max_mps2
+        assert v.equipped
+        # Mode plan plans from the ramp's entry and lets drivers accelerate as they do.
+        parts = (Part.R1, Part.R2, Part.R3) if mode == "plan" else (Part.R2, Part.R3)
+        assert v.part in parts
+        # Mode plan brings a vehicle above v_max down at a comfortable rate, not at once.
+        v_top = max(p.idm.v_max_mps, v.speed_mps) if mode == "plan" else p.idm.v_max_mps
+        assert 0.0 <= a.speed_mps <= v_top + 1e-9
+        a_max = p.plan.driver_accel_mps2 if mode == "plan" else p.idm.a_max_mps2
+        assert math.isfinite(a.accel_mps2) and -9.0 - 1e-9 <= a.accel_mps2 <= a_max + 1e-9
+        if mode == "plan":  # never harder braking than comfortable
+            assert a.accel_mps2 >= -p.plan.b_comf_mps2 - 1e-9
     if mode == "paper":
         assert len(g.advice) <= 1

@@ -24,7 +24,7 @@ from services.rsu_gateway.protocol import ObuStatus
 
 S = 1_000_000_000
 # the default site: 800 m of mainline to the gore, R1 150 m, R2 100 m, R3 150 m
-GEO = Geometry(800.0, 150.0, 100.0, 150.0, 100 / 3.6)
+GEO = Geometry(800.0, 150.0, 100.0, 150.0, 100 / 3.6, 40 / 3.6, 80 / 3.6)
 
 
 def road(station_m: float) -> tuple[str, float]:

@@ -43,8 +43,7 @@ class DenoiseService:
         self.site = cfg.site.name
         s = cfg.site
         p = cfg.params
-        geo = Geometry(s.upstream_length_m, s.r1_length_m, s.r2_length_m, s.r3_length_m,
-                       s.mainline_speed_limit_mps)
+        geo = Geometry.of_site(s)
         self.lost_after_s = float(p["denoise.lost_after_s"])
         self.fusion = Fusion.from_params(geo, p, self.lost_after_s)
         self.lock = threading.Lock()

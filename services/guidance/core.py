@@ -25,6 +25,9 @@ from collections.abc import Mapping, Sequence
 from enum import StrEnum
 from typing import Any
 
+from services.guidance import plan as planning
+from services.guidance.plan import PlanParams
+
 
 class Part(StrEnum):
     MAINLINE = "mainline"
@@ -71,6 +74,15 @@ class Geometry:
     r2_length_m: float
     r3_length_m: float
     mainline_speed_limit_mps: float
+    r1_speed_limit_mps: float = math.inf  # inf: not known (mode plan then takes the mainline's)
+    r2_speed_limit_mps: float = math.inf
+
+    @staticmethod
+    def of_site(site: Any) -> Geometry:
+        """The geometry of a site (rampguide.config.Site)."""
+        return Geometry(site.upstream_length_m, site.r1_length_m, site.r2_length_m,
+                        site.r3_length_m, site.mainline_speed_limit_mps,
+                        site.r1_speed_limit_mps, site.r2_speed_limit_mps)
 
     def station(self, v: VehicleState) -> float:
         if v.part is Part.MAINLINE:
@@ -111,6 +123,7 @@ class GuidanceParams:
     gap_candidates: int
     advise_in_r3: str = "mode"  # mode | always | never
     gap_sigma_k: float = 0.0    # mode gap: gap-length margins of k standard deviations
+    plan: PlanParams | None = None  # mode plan's parameters
 
     @staticmethod
     def from_config(params: Mapping[str, Any], mainline_speed_limit_mps: float) -> GuidanceParams:
@@ -136,6 +149,7 @@ class GuidanceParams:
             gap_candidates=params["guidance.gap.candidates"],
             advise_in_r3=params["guidance.advise_in_r3"],
             gap_sigma_k=params["guidance.gap.sigma_k"],
+            plan=PlanParams.from_config(params),
         )
 
 
@@ -143,6 +157,8 @@ class State(StrEnum):
     FOLLOW = "follow"  # following the virtual vehicle's mainline leader
     FREE = "free"      # no leader in range: free-road term of IDM only
     SLOT = "slot"      # mode gap: tracking the centre of a chosen mainline gap
+    PLAN = "plan"      # mode plan: on a planned trajectory into an assigned gap
+    STOP = "stop"      # mode plan: no gap reachable before R3 ends: a comfortable stop
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -369,7 +385,7 @@ def advise(snapshot: Sequence[VehicleState], geo: Geometry, p: GuidanceParams,
     chosen gap unless a clearly better one appears); the other modes ignore it."""
     memory = memory or {}
     chosen: dict[str, str | None] = {}
-    if p.mode not in ("paper", "all", "gap"):
+    if p.mode not in ("paper", "all", "gap", "plan"):
         raise GuidanceInputError(f"unknown guidance mode '{p.mode}'")
     _check(snapshot, geo)
     placed = [_Placed(v, geo.station(v)) for v in snapshot]
@@ -384,6 +400,18 @@ def advise(snapshot: Sequence[VehicleState], geo: Geometry, p: GuidanceParams,
                     and near_lo <= x.station <= near_hi), key=lambda x: -x.station)
     # Task 2: lane-change eligibility of R3 vehicles.
     eligible = {x.v.vehicle_id for x in seg[Part.R3] if _eligible(x, outer, p)}
+    if p.mode == "plan":
+        lane0 = sorted((x for x in placed if x.v.part is Part.MAINLINE and x.v.lane == 0
+                        and near_lo - _PLAN_REACH_M <= x.station <= near_hi),
+                       key=lambda x: -x.station)
+        advice, chosen, target_id = _advise_plan(seg, lane0, geo, p, memory)
+        return Guidance(
+            advice=tuple(advice), target_id=target_id,
+            segments={part.value: tuple(x.v.vehicle_id for x in seg[part])
+                      for part in RAMP_PARTS},
+            eligible_r3=tuple(x.v.vehicle_id for x in seg[Part.R3]
+                              if x.v.vehicle_id in eligible),
+            memory=chosen)
     window = min(p.mapping_window_m, geo.r2_length_m)
     in_window = [x for x in seg[Part.R2] if x.station >= -window]
     ineligible_r3 = [x for x in seg[Part.R3] if x.v.vehicle_id not in eligible]
@@ -452,3 +480,126 @@ def advise(snapshot: Sequence[VehicleState], geo: Geometry, p: GuidanceParams,
         eligible_r3=tuple(x.v.vehicle_id for x in seg[Part.R3] if x.v.vehicle_id in eligible),
         memory=chosen,
     )
+
+
+# Mode plan looks this much further upstream on the mainline than the other modes: a vehicle at
+# the ramp's entry merges some 20 s later, when today's upstream traffic has come by.
+_PLAN_REACH_M = 700.0
+
+
+def _advise_plan(seg: Mapping[Part, Sequence[_Placed]], lane0: Sequence[_Placed], geo: Geometry,
+                 p: GuidanceParams, memory: Mapping[str, str | None],
+                 ) -> tuple[list[Advice], dict[str, str | None], str | None]:
+    """Mode plan (services/guidance/plan.py): the ramp vehicles in the planning window, front
+    first, assigned to predicted mainline slots; each equipped one advised along its plan."""
+    pp = p.plan
+    if pp is None:
+        raise GuidanceInputError("mode plan needs its parameters (guidance.plan.*)")
+    v_main = geo.mainline_speed_limit_mps
+    limits = planning.Limits(
+        -geo.r2_length_m,
+        geo.r1_speed_limit_mps if math.isfinite(geo.r1_speed_limit_mps) else v_main,
+        geo.r2_speed_limit_mps if math.isfinite(geo.r2_speed_limit_mps) else v_main,
+        v_main)
+    window = min(pp.window_m, geo.r1_length_m + geo.r2_length_m)
+    ramp = sorted((x for part in RAMP_PARTS for x in seg[part]
+                   if x.station >= -window), key=lambda x: -x.station)
+    movers = [planning.Mover(m.v.vehicle_id, m.station, m.v.speed_mps, m.v.length_m,
+                             m.v.pos_sd_m, m.v.speed_sd_mps) for m in lane0]
+    # Traffic may enter behind the last vehicle seen: the site's upstream end is a vehicle
+    # coming at the lane's speed, so the open road behind the last one is no promise.
+    lane_speed = (sum(m.speed_mps for m in movers) / len(movers)) if movers else v_main
+    edge = -geo.upstream_length_m
+    if not movers or movers[-1].station_m > edge + 1.0:
+        movers.append(planning.Mover(_UPSTREAM_EDGE, edge, lane_speed, 0.1, 0.0, 0.0))
+    slots = planning.slots_of(movers, max(1, min(len(ramp), _PLAN_SLOTS_PER_GAP)),
+                              open_behind=False)
+    egos, costs, natural_t = [], [], []
+    for x in ramp:
+        lim = limits.at(x.station)
+        factor = min(1.1, max(1.0, x.v.speed_mps / lim)) if lim > 0 else 1.0
+        ego = planning.Ego(x.v.vehicle_id, x.station, x.v.speed_mps, x.v.length_m,
+                           x.v.equipped, x.v.part is Part.R3)
+        natural: dict[float, tuple[float, float]] = {}
+        t_nat, _ = planning.natural_arrival(x.station, x.v.speed_mps, pp.merge_station_m,
+                                            limits, pp.driver_accel_mps2, factor)
+        prev = memory.get(x.v.vehicle_id)
+        row: list[planning.Plan | None] = []
+        for sl in slots:
+            if not _slot_in_reach(sl, max(pp.merge_station_m, x.station), t_nat, pp.max_delay_s):
+                row.append(None)
+                continue
+            pl = planning.plan_for(ego, sl, limits, geo.r3_length_m, pp, factor, natural)
+            if pl is not None and not ego.equipped:
+                # Left to its driver: it takes a slot it reaches on its own, nothing else.
+                pl = dataclasses.replace(pl, cost=0.0) if pl.delay_s <= 0.5 else None
+            if pl is not None and prev is not None and sl.key == prev:
+                pl = dataclasses.replace(pl, cost=pl.cost - pp.switch_cost)
+            row.append(pl)
+        egos.append(ego)
+        costs.append(row)
+        natural_t.append(t_nat)
+    # Vehicles with no slot at all (the merge lane ends before any) stop; the rest are assigned.
+    plannable = [i for i, row in enumerate(costs) if any(c is not None for c in row)]
+    picks = planning.assign([egos[i] for i in plannable], slots, [costs[i] for i in plannable])
+    pick_of = {i: s for i, s in zip(plannable, picks, strict=True)}
+    advice: list[Advice] = []
+    chosen: dict[str, str | None] = {}
+    target_id = None
+    for i, (x, ego) in enumerate(zip(ramp, egos, strict=True)):
+        s = pick_of.get(i)
+        pl = costs[i][s] if s is not None else None
+        if not ego.equipped:
+            continue
+        if target_id is None:
+            target_id = ego.vehicle_id
+        if pl is None:
+            stop = planning.stop_plan(ego, geo.r3_length_m, pp)
+            speed = _comfortable(planning.stop_speed(ego, stop.merge_m, p.cycle_s,
+                                                     pp.b_comf_mps2, pp.driver_accel_mps2),
+                                 ego.speed_mps, p.cycle_s, pp)
+            chosen[ego.vehicle_id] = None
+            advice.append(Advice(ego.vehicle_id, (speed - ego.speed_mps) / p.cycle_s, speed,
+                                 None, None, x.station, State.STOP,
+                                 "no gap reachable before R3 ends: stop comfortably at "
+                                 f"{stop.merge_m:.0f} m"))
+            continue
+        chosen[ego.vehicle_id] = pl.slot_key
+        speed = planning.plan_speed(pl, ego.speed_mps, p.cycle_s, pp.driver_accel_mps2)
+        speed = _comfortable(min(speed, p.idm.v_max_mps), ego.speed_mps, p.cycle_s, pp)
+        gap = None
+        if pl.front_id is not None:
+            f = next(m for m in movers if m.vehicle_id == pl.front_id)
+            gap = f.station_m - f.length_m - x.station
+        advice.append(Advice(
+            ego.vehicle_id, (speed - ego.speed_mps) / p.cycle_s, speed, pl.front_id, gap,
+            x.station, State.PLAN,
+            f"gap behind {pl.front_id or 'open road'} "
+            f"(ahead of {pl.back_id or 'open road'}): "
+            f"at {pl.merge_m:.0f} m into R3 in {pl.t_end_s:.1f} s at "
+            f"{pl.speed_end_mps * 3.6:.0f} km/h, {pl.delay_s:.1f} s later than on its own"))
+    return advice, chosen, target_id
+
+
+_PLAN_SLOTS_PER_GAP = 6
+
+
+def _comfortable(speed: float, v0: float, cycle_s: float, pp: PlanParams) -> float:
+    """An advised speed within one cycle of comfortable braking and of the drivers'
+    acceleration from the present speed (never a harder brake than comfortable)."""
+    return max(min(speed, v0 + pp.driver_accel_mps2 * cycle_s),
+               v0 - pp.b_comf_mps2 * cycle_s, 0.0)
+_UPSTREAM_EDGE = "(upstream edge)"
+
+
+def _slot_in_reach(slot: planning.Slot, merge_m: float, t_nat_s: float,
+                   max_delay_s: float) -> bool:
+    """Coarse prune before planning: the slot's back has not passed the first merge point
+    before the vehicle can get there, and its front comes by within max_delay_s after."""
+    if slot.back is not None and slot.back.speed_mps > 0.1:
+        if (merge_m - slot.back.station_m) / slot.back.speed_mps < t_nat_s - 3.0:
+            return False
+    if slot.front is not None and slot.front.speed_mps > 0.1:
+        if (merge_m - slot.front.station_m) / slot.front.speed_mps > t_nat_s + max_delay_s:
+            return False
+    return True

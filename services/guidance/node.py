@@ -36,8 +36,7 @@ class GuidanceNode:
     def __init__(self, cfg: Config) -> None:
         site = cfg.site
         self.site_name = site.name
-        self.geo = Geometry(site.upstream_length_m, site.r1_length_m, site.r2_length_m,
-                            site.r3_length_m, site.mainline_speed_limit_mps)
+        self.geo = Geometry.of_site(site)
         self.params = GuidanceParams.from_config(cfg.params, site.mainline_speed_limit_mps)
         self.cycle_ns = int(round(self.params.cycle_s * 1e9))
         # Advice stays valid for two cycles: one missed cycle is tolerated, two are not.

@@ -176,8 +176,7 @@ class GatewayService:
         self.radio = radio
         self.keys = keys
         s = cfg.site
-        self.geo = Geometry(s.upstream_length_m, s.r1_length_m, s.r2_length_m, s.r3_length_m,
-                            s.mainline_speed_limit_mps)
+        self.geo = Geometry.of_site(s)
         self.binder = Binder(binding_config(p), self.geo) if radio is not None else None
         self.core = Gateway(obu_of=self._obu_of)
         self.last_guidance_ns = self.clock()
