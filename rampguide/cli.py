@@ -55,13 +55,14 @@ def cmd_compare(args: argparse.Namespace) -> int:
     cfg = _load(args)
     if args.seeds < 1:
         raise ConfigError(f"--seeds {args.seeds}: must be at least 1")
-    pairs: list[tuple[dict[str, Any], dict[str, Any]]] = []
+    done: list[tuple[dict[str, Any], dict[str, Any], dict[str, Any]]] = []
     tasks = [("compare", cfg, seed) for seed in range(args.first_seed,
                                                        args.first_seed + args.seeds)]
     run_pairs(tasks, args.workers or workers_default(),
-              lambda _k, _s, b, g: pairs.append((b, g)), backend=args.backend,
+              lambda _k, _s, b, g, f: done.append((b, g, f)), backend=args.backend,
               progress=not args.json and sys.stderr.isatty())
-    summary = summarise(pairs)
+    done.sort(key=lambda d: d[0]["seed"])
+    summary = summarise([(b, g) for b, g, _ in done], [f for _, _, f in done])
     if args.json:
         print(json.dumps(_json_safe(summary), indent=2, sort_keys=True))
     else:
@@ -70,12 +71,19 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _json_safe(d: dict[str, Any]) -> dict[str, Any]:
-    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-            for k, v in d.items()}
+    """The summary with every non-finite number (also inside a list, an interval) as None."""
+    def safe(v: Any) -> Any:
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, list | tuple):
+            return [safe(x) for x in v]
+        return v
+
+    return {k: safe(v) for k, v in d.items()}
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from sim.compare import workers_default
+    from sim.compare import fmt_pct, workers_default
     from sim.sweep import PRESETS, REFERENCE, Series, Sweep, run_sweep
 
     cfg = _load(args)
@@ -109,7 +117,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     for r in rows:
         print(f"{r['series']:>18} {sweep.axis_key}={r['value']:<8g} fuel saving median "
               f"{100 * r['fuel_saving_median']:+6.1f}% (IQR {100 * r['fuel_saving_p25']:+.1f} "
-              f".. {100 * r['fuel_saving_p75']:+.1f}), collisions guided "
+              f".. {100 * r['fuel_saving_p75']:+.1f}), ramp recovery pooled "
+              f"{fmt_pct(r['ramp_recovery_pooled'], 0)}, collisions guided "
               f"{r['collisions_guided']}")
     for k in kept:
         print(f"{k['series']:>18} {sweep.axis_key}={k['value']:<8g} keeps "

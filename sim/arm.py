@@ -2,8 +2,8 @@
 evaluation (sim/runner.py) and the digital twin on the bus (sim/twin.py).
 
 The owner steps it, reads the roadside snapshot, and applies advice; it keeps every measurement
-(fuel, hard braking, time-to-collision, ramp queue, collisions, teleports) and summarises the
-measured vehicle set at the end (sim/runner.py: _summarise).
+(fuel, hard braking, time-to-collision, time stopped, ramp queue, collisions, teleports) and
+summarises the measured vehicle set at the end (sim/runner.py: _summarise).
 """
 
 from __future__ import annotations
@@ -19,11 +19,15 @@ from sim.network import EDGE_MAIN_DOWN, EDGE_MAIN_UP, EDGE_MERGE, EDGE_R1, EDGE_
 LCM_COOPERATIVE = 1621
 LCM_NON_COOPERATIVE = 1617
 
+# A vehicle on the road that has moved at this speed or faster and is slower at a step has
+# come to a halt (a stop): that step's length counts as time stopped. Neither the insertion wait
+# (off the road) nor the crawl of a car inserted close behind its leader, before it first
+# reaches this speed, counts: both are the insertion's (insertion delay, ramp queue).
+STOP_SPEED_MPS = 0.5
+
 
 def geometry(cfg: Config) -> Geometry:
-    s = cfg.site
-    return Geometry(s.upstream_length_m, s.r1_length_m, s.r2_length_m, s.r3_length_m,
-                    s.mainline_speed_limit_mps)
+    return Geometry.of_site(cfg.site)
 
 
 class ArmSim:
@@ -109,6 +113,11 @@ class ArmSim:
                 rec.braking = False
             lead = r.get(tc.VAR_LEADER)
             v = r[tc.VAR_SPEED]
+            if v < STOP_SPEED_MPS:
+                if rec.moved and v >= 0.0:  # INVALID (< 0) while a vehicle teleports
+                    rec.stopped_s += step
+            elif not rec.moved:
+                rec.moved = True
             if lead and lead[0]:
                 lr = results.get(lead[0])
                 if lr is not None:

@@ -1,4 +1,9 @@
-"""Baseline against guided over K seeds for one setting: the paired comparison and its summary."""
+"""Baseline against guided over K seeds for one setting: the paired comparison and its summary.
+
+Every pair comes with its seed's free-flow reference (sim/freeflow.py): what is avoidable at all
+(baseline - free flow) and how much of it guidance recovers, with paired bootstrap intervals over
+the seeds and the merge's gap-acceptance capacity beside the ramp demand.
+"""
 
 from __future__ import annotations
 
@@ -7,13 +12,22 @@ import multiprocessing as mp
 import os
 import sys
 import time
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import numpy as np
 
 from rampguide.config import Config
+from sim.freeflow import T_CRITICAL_S, T_FOLLOW_UP_S, free_flow, merge_capacity_vph
 from sim.runner import ArmResult, run_pair
+
+Arm = dict[str, Any]
+# on_done(key, seed, baseline, guided, free flow) of run_pairs
+OnDone = Callable[[Any, int, Arm, Arm, Arm], None]
+
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 20240      # fixed: the printed intervals are reproducible
 
 
 def saving(base_fuel_g: float, guided_fuel_g: float) -> float:
@@ -27,11 +41,18 @@ def fuel_saving(base: ArmResult, guided: ArmResult) -> float:
     return saving(base.fuel_g, guided.fuel_g)
 
 
-def _pair_task(args: tuple[Any, Config, int, str]) -> tuple[Any, int, dict[str, Any],
-                                                              dict[str, Any]]:
+def recovery(base_g: float, guided_g: float, free_g: float) -> float:
+    """Share of the avoidable fuel (baseline - free flow) that guidance saves:
+    (baseline - guided) / (baseline - free flow); nan when nothing was avoidable."""
+    avoidable = base_g - free_g
+    return (base_g - guided_g) / avoidable if avoidable > 0 else float("nan")
+
+
+def _pair_task(args: tuple[Any, Config, int, str]) -> tuple[Any, int, Arm, Arm, Arm]:
+    """One seed: baseline and guided arm, and the seed's free flow (cached)."""
     key, cfg, seed, backend = args
     base, guided = run_pair(cfg, seed, backend)
-    return key, seed, base.as_dict(), guided.as_dict()
+    return key, seed, base.as_dict(), guided.as_dict(), free_flow(cfg, seed, backend)
 
 
 def workers_default() -> int:
@@ -39,10 +60,10 @@ def workers_default() -> int:
                else (os.cpu_count() or 1))
 
 
-def run_pairs(tasks: Sequence[tuple[Any, Config, int]], workers: int,
-              on_done: Callable[[Any, int, dict[str, Any], dict[str, Any]], None],
+def run_pairs(tasks: Sequence[tuple[Any, Config, int]], workers: int, on_done: OnDone,
               backend: str = "libsumo", progress: bool = True, label: str = "runs") -> None:
-    """Run (key, config, seed) pairs on `workers` processes; on_done gets each finished pair."""
+    """Run (key, config, seed) pairs on `workers` processes; on_done(key, seed, baseline,
+    guided, free flow) gets each finished pair with its seed's free flow."""
     total = len(tasks)
     if total == 0:
         return
@@ -70,16 +91,16 @@ def run_pairs(tasks: Sequence[tuple[Any, Config, int]], workers: int,
     report()
     args = [(key, cfg, seed, backend) for key, cfg, seed in tasks]
     if workers <= 1:
-        results: Iterable[tuple[Any, int, dict[str, Any], dict[str, Any]]] = map(_pair_task, args)
-        for key, seed, b, g in results:
-            on_done(key, seed, b, g)
+        results: Iterable[tuple[Any, int, Arm, Arm, Arm]] = map(_pair_task, args)
+        for key, seed, b, g, f in results:
+            on_done(key, seed, b, g, f)
             done += 1
             report()
     else:
         # libsumo holds one simulation per process: each worker runs its pairs one by one.
         with mp.get_context("spawn").Pool(workers, maxtasksperchild=200) as pool:
-            for key, seed, b, g in pool.imap_unordered(_pair_task, args, chunksize=1):
-                on_done(key, seed, b, g)
+            for key, seed, b, g, f in pool.imap_unordered(_pair_task, args, chunksize=1):
+                on_done(key, seed, b, g, f)
                 done += 1
                 report()
     if progress and tty:
@@ -91,21 +112,92 @@ def _q(xs: Iterable[float], q: float) -> float:
     return float(np.percentile(arr, q)) if arr.size else float("nan")
 
 
-def summarise(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, Any]:
-    """The comparison over seeds. Fuel per vehicle is over the vehicle set of each seed; travel
-    times and time losses are means over seeds of the per-seed means."""
+def _ratio(num: float, den: float) -> float:
+    return float(num / den) if den > 0 else float("nan")
+
+
+def _mean_of(rows: Sequence[Arm], key: str) -> float:
+    """Mean over seeds of one value, nan values left out."""
+    vals = [r[key] for r in rows if r[key] == r[key]]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def _per_veh(rows: Sequence[Arm]) -> float:
+    """Mean over seeds of the fuel per vehicle of each seed's vehicle set."""
+    vals = [r["fuel_g"] / r["set_size"] for r in rows if r["set_size"]]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def bootstrap_ci(stat: Callable[[np.ndarray], np.ndarray], n_seeds: int,
+                 resamples: int = BOOTSTRAP_RESAMPLES, rng_seed: int = BOOTSTRAP_SEED,
+                 level: float = 0.95) -> list[float]:
+    """Paired percentile bootstrap interval [lo, hi] of a statistic over seeds. The seeds are
+    resampled with replacement, a seed's arms and free flow together: `stat` maps a
+    (resamples, n_seeds) matrix of seed indices to one value per row. Rows where the statistic
+    is undefined (nan) are left out; [nan, nan] for fewer than two seeds or where the statistic
+    is undefined on the seeds as they are (e.g. a recovery with nothing avoidable)."""
+    nan = float("nan")
+    if n_seeds < 2 or not math.isfinite(at_point(stat, n_seeds)):
+        return [nan, nan]
+    rng = np.random.default_rng(rng_seed)
+    idx = rng.integers(0, n_seeds, size=(resamples, n_seeds))
+    vals = np.asarray(stat(idx), dtype=float)
+    vals = vals[np.isfinite(vals)]
+    if not vals.size:
+        return [nan, nan]
+    tail = 50.0 * (1.0 - level)
+    lo, hi = np.percentile(vals, [tail, 100.0 - tail])
+    return [float(lo), float(hi)]
+
+
+def pooled_ratio(num: Sequence[float], den: Sequence[float]) -> Callable[[np.ndarray],
+                                                                         np.ndarray]:
+    """The statistic sum(num) / sum(den) over the seeds of each row of an index matrix (nan
+    where sum(den) <= 0). With num = baseline - guided it is the pooled saving (den = baseline)
+    or the pooled recovery (den = baseline - free flow)."""
+    top, bottom = np.asarray(num, dtype=float), np.asarray(den, dtype=float)
+
+    def stat(idx: np.ndarray) -> np.ndarray:
+        t, b = top[idx].sum(axis=1), bottom[idx].sum(axis=1)
+        return np.divide(t, b, out=np.full(t.shape, np.nan), where=b > 0)
+
+    return stat
+
+
+def resampled_median(values: Sequence[float]) -> Callable[[np.ndarray], np.ndarray]:
+    """The statistic median(values) over the seeds of each row of an index matrix (nan values
+    left out; nan where a row has none)."""
+    vals = np.asarray(values, dtype=float)
+
+    def stat(idx: np.ndarray) -> np.ndarray:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a row of nan alone: nan
+            return np.nanmedian(vals[idx], axis=1)
+
+    return stat
+
+
+def at_point(stat: Callable[[np.ndarray], np.ndarray], n_seeds: int) -> float:
+    """A resampling statistic on the seeds as they are (its point estimate)."""
+    return float(stat(np.arange(n_seeds)[None, :])[0])
+
+
+def summarise(pairs: Sequence[tuple[Arm, Arm]], free: Sequence[Arm]) -> dict[str, Any]:
+    """The comparison over seeds; `free` holds each pair's free flow (sim/freeflow.py), in the
+    same order. Fuel per vehicle is over the vehicle set of each seed; travel times and time
+    losses are means over seeds of the per-seed means; counts (hard brakes, stops, ...) and
+    time stopped are totals over the seeds."""
+    if [b["seed"] for b, _ in pairs] != [f["seed"] for f in free]:
+        raise ValueError("summarise: the free-flow results do not match the pairs seed by seed")
+    arms = ([b for b, _ in pairs], [g for _, g in pairs])
+
     def savings_of(key: str) -> list[float]:
         return [saving(b[key], g[key]) for b, g in pairs if b[key] > 0]
 
     savings = savings_of("fuel_g")
 
     def mean(arm: int, key: str) -> float:
-        vals = [p[arm][key] for p in pairs if p[arm][key] == p[arm][key]]
-        return float(np.mean(vals)) if vals else float("nan")
-
-    def per_veh(arm: int) -> float:
-        return float(np.mean([p[arm]["fuel_g"] / p[arm]["set_size"] for p in pairs
-                              if p[arm]["set_size"]]))
+        return _mean_of(arms[arm], key)
 
     def total(arm: int, key: str) -> int:
         return int(sum(p[arm][key] for p in pairs))
@@ -124,14 +216,20 @@ def summarise(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[st
         "fuel_saving_mean": float(np.mean(savings)) if savings else float("nan"),
         "fuel_saving_pooled": saving(sum(b["fuel_g"] for b, _ in pairs),
                                      sum(g["fuel_g"] for _, g in pairs)),
-        "baseline_fuel_g_per_veh": per_veh(0),
-        "guided_fuel_g_per_veh": per_veh(1),
+        "baseline_fuel_g_per_veh": _per_veh(arms[0]),
+        "guided_fuel_g_per_veh": _per_veh(arms[1]),
     }
     for name, arm in (("baseline", 0), ("guided", 1)):
         out[f"collisions_{name}"] = total(arm, "collisions")
         out[f"teleports_{name}"] = total(arm, "teleports")
         out[f"unfinished_{name}"] = total(arm, "unfinished")
         out[f"hard_brakes_{name}"] = total(arm, "hard_brakes")
+        out[f"ramp_stops_{name}"] = total(arm, "ramp_stopped")
+        out[f"mainline_stops_{name}"] = total(arm, "main_stopped")
+        out[f"ramp_time_stopped_s_{name}"] = float(sum(p[arm]["ramp_time_stopped_s"]
+                                                       for p in pairs))
+        out[f"mainline_time_stopped_s_{name}"] = float(sum(p[arm]["main_time_stopped_s"]
+                                                           for p in pairs))
         out[f"ramp_travel_time_s_{name}"] = mean(arm, "ramp_travel_time_s")
         out[f"ramp_time_loss_s_{name}"] = mean(arm, "ramp_time_loss_s")
         out[f"mainline_travel_time_s_{name}"] = mean(arm, "main_travel_time_s")
@@ -145,7 +243,54 @@ def summarise(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[st
     out["vehicles_per_run"] = mean(0, "set_size")
     out["ramp_vehicles_per_run"] = mean(0, "set_ramp")
     out["advised_vehicles_per_run"] = mean(1, "advised_vehicles")
+    out.update(_limit(arms[0], arms[1], free))
     return out
+
+
+def _limit(base: Sequence[Arm], guided: Sequence[Arm], free: Sequence[Arm]) -> dict[str, Any]:
+    """What is avoidable (baseline - free flow) and how much guidance recovers of it, pooled over
+    the seeds (sums) and as medians of per-seed values; the paired bootstrap intervals; the
+    merge's gap-acceptance capacity (median over seeds) against the ramp demand."""
+    def col(rows: Sequence[Arm], key: str) -> np.ndarray:
+        return np.array([r[key] for r in rows], dtype=float)
+
+    n = len(base)
+    b_fleet, g_fleet, f_fleet = (col(rows, "fuel_g") for rows in (base, guided, free))
+    b_ramp, g_ramp, f_ramp = (col(rows, "fuel_g_ramp") for rows in (base, guided, free))
+    fleet_saving = pooled_ratio(b_fleet - g_fleet, b_fleet)
+    ramp_saving = pooled_ratio(b_ramp - g_ramp, b_ramp)
+    fleet_recovery = pooled_ratio(b_fleet - g_fleet, b_fleet - f_fleet)
+    ramp_recovery = pooled_ratio(b_ramp - g_ramp, b_ramp - f_ramp)
+    per_seed_saving = [saving(b, g) for b, g in zip(b_fleet, g_fleet, strict=True)]
+    capacity_vph = _q((merge_capacity_vph(f["gore_passages_s"], f["window_start_s"],
+                                          f["window_s"]) for f in free), 50)
+    ramp_vph = free[0]["ramp_vph"] if free else float("nan")
+    return {
+        "freeflow_fuel_g_per_veh": _per_veh(free),
+        "freeflow_ramp_travel_time_s": _mean_of(free, "ramp_travel_time_s"),
+        "freeflow_mainline_travel_time_s": _mean_of(free, "main_travel_time_s"),
+        "ramp_avoidable_fuel_g_per_veh": _ratio((b_ramp - f_ramp).sum(),
+                                                col(base, "set_ramp").sum()),
+        "fleet_avoidable_fuel_g_per_veh": _ratio((b_fleet - f_fleet).sum(),
+                                                 col(base, "set_size").sum()),
+        "fleet_avoidable_share": _ratio((b_fleet - f_fleet).sum(), b_fleet.sum()),
+        "ramp_avoidable_share": _ratio((b_ramp - f_ramp).sum(), b_fleet.sum()),
+        "ramp_recovery_pooled": at_point(ramp_recovery, n) if n else float("nan"),
+        "fleet_recovery_pooled": at_point(fleet_recovery, n) if n else float("nan"),
+        "ramp_recovery_median": _q(map(recovery, b_ramp, g_ramp, f_ramp), 50),
+        "fleet_recovery_median": _q(map(recovery, b_fleet, g_fleet, f_fleet), 50),
+        "ramp_fuel_saving_pooled": at_point(ramp_saving, n) if n else float("nan"),
+        "fuel_saving_ci95": bootstrap_ci(fleet_saving, n),
+        "fuel_saving_median_ci95": bootstrap_ci(resampled_median(per_seed_saving), n),
+        "ramp_fuel_saving_ci95": bootstrap_ci(ramp_saving, n),
+        "ramp_recovery_ci95": bootstrap_ci(ramp_recovery, n),
+        "merge_capacity_vph": capacity_vph,
+        "ramp_demand_over_capacity": (ramp_vph / capacity_vph if capacity_vph > 0
+                                      else math.inf),
+        "ramp_stops_freeflow": int(col(free, "ramp_stopped").sum()),
+        "mainline_stops_freeflow": int(col(free, "main_stopped").sum()),
+        "unfinished_freeflow": int(col(free, "unfinished").sum()),
+    }
 
 
 def format_summary(cfg: Config, s: dict[str, Any]) -> str:
@@ -187,4 +332,67 @@ def format_summary(cfg: Config, s: dict[str, Any]) -> str:
     ]
     for label, kb, kg, fmt in rows:
         lines.append(f"  {label:<32}{fmt.format(s[kb]):>12}{fmt.format(s[kg]):>12}")
-    return "\n".join(lines)
+    return "\n".join(lines + [""] + avoidable_lines(cfg, s))
+
+
+def fmt_pct(x: float, digits: int = 1) -> str:
+    """x as a signed percentage, or n/a where it is undefined (nan)."""
+    return f"{x:+.{digits}%}" if x == x else "n/a"
+
+
+def _ci(pair: Sequence[float], digits: int = 1) -> str:
+    return f"[{fmt_pct(pair[0], digits)}, {fmt_pct(pair[1], digits)}]"
+
+
+def capacity_line(cfg: Config, s: dict[str, Any]) -> str:
+    """One line: the ramp demand against the merge's estimated gap-acceptance capacity, and
+    whether it exceeds it (so that part of the delay is unavoidable whatever the advice)."""
+    ratio = s["ramp_demand_over_capacity"]
+    verdict = ("above it: part of the delay is unavoidable whatever the advice" if ratio > 1
+               else "below it: the gaps can carry the ramp demand on average")
+    return (f"merge capacity by gap acceptance (t_c {T_CRITICAL_S:.1f} s, "
+            f"t_f {T_FOLLOW_UP_S:.1f} s, median over seeds) {s['merge_capacity_vph']:.0f} veh/h; "
+            "ramp demand "
+            f"{cfg.params['sim.ramp_vph']:g} veh/h is {ratio:.2f} of it, {verdict}")
+
+
+def avoidable_lines(cfg: Config, s: dict[str, Any]) -> list[str]:
+    """The summary's block "what is avoidable": the free flow, the avoidable fuel, how much of
+    it guidance recovers, the capacity line, the bootstrap intervals and the stops."""
+    n = s["runs"]
+    nothing_avoidable = (s["ramp_avoidable_fuel_g_per_veh"] <= 0
+                         or s["fleet_avoidable_share"] <= 0)
+    lines = [
+        "  what is avoidable (free flow: the same vehicles with the other stream off the road, "
+        "unguided)",
+        f"    free-flow fuel per vehicle {s['freeflow_fuel_g_per_veh']:.1f} g (baseline "
+        f"{s['baseline_fuel_g_per_veh']:.1f}, guided {s['guided_fuel_g_per_veh']:.1f}); "
+        f"free-flow ramp travel time {s['freeflow_ramp_travel_time_s']:.1f} s",
+        f"    avoidable fuel (baseline - free flow): {s['ramp_avoidable_fuel_g_per_veh']:.1f} g "
+        f"per ramp vehicle, {s['ramp_avoidable_share']:.1%} of the fleet's fuel; all vehicles "
+        f"{s['fleet_avoidable_share']:.1%}",
+        f"    recovered by guidance (saving / avoidable): ramp "
+        f"{fmt_pct(s['ramp_recovery_pooled'], 0)} pooled, {fmt_pct(s['ramp_recovery_median'], 0)}"
+        f" median; fleet {fmt_pct(s['fleet_recovery_pooled'], 0)} pooled, "
+        f"{fmt_pct(s['fleet_recovery_median'], 0)} median",
+    ] + ([
+        "    (free flow is no fuel floor: alone on the road vehicles keep their desired speed, "
+        "which burns more than following slower traffic; where the baseline burns no more, "
+        "nothing is avoidable and the recovery is n/a)"] if nothing_avoidable else []) + [
+        f"    {capacity_line(cfg, s)}",
+        f"    95 % intervals, paired bootstrap over the {n} seeds:",
+        f"      fleet saving pooled {fmt_pct(s['fuel_saving_pooled'])} "
+        f"{_ci(s['fuel_saving_ci95'])}, median {fmt_pct(s['fuel_saving_median'])} "
+        f"{_ci(s['fuel_saving_median_ci95'])}",
+        f"      ramp saving pooled {fmt_pct(s['ramp_fuel_saving_pooled'])} "
+        f"{_ci(s['ramp_fuel_saving_ci95'])}, ramp recovery pooled "
+        f"{fmt_pct(s['ramp_recovery_pooled'], 0)} {_ci(s['ramp_recovery_ci95'], 0)}",
+        f"    stopped vehicles, total over the {n} seeds, baseline -> guided (free flow):",
+        f"      ramp {s['ramp_stops_baseline']} -> {s['ramp_stops_guided']} "
+        f"({s['ramp_stops_freeflow']}), mainline {s['mainline_stops_baseline']} -> "
+        f"{s['mainline_stops_guided']} ({s['mainline_stops_freeflow']}); time stopped ramp "
+        f"{s['ramp_time_stopped_s_baseline']:.0f} -> {s['ramp_time_stopped_s_guided']:.0f} s, "
+        f"mainline {s['mainline_time_stopped_s_baseline']:.0f} -> "
+        f"{s['mainline_time_stopped_s_guided']:.0f} s",
+    ]
+    return lines

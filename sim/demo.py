@@ -41,11 +41,14 @@ def run_demo(cfg: Config, seeds: int, out_dir: Path, workers: int | None,
         report_closed_loop(res, config_for_loop())
     print(f"Part 2: {seeds} seeds of baseline against guided merging in SUMO, in-process "
           f"(writes {out_dir}/)", flush=True)
-    pairs: list[tuple[dict[str, Any], dict[str, Any]]] = []
+    done: list[tuple[dict[str, Any], dict[str, Any], dict[str, Any]]] = []
     tasks = [("demo", cfg, seed) for seed in range(1, seeds + 1)]
-    run_pairs(tasks, workers or workers_default(), lambda _k, _s, b, g: pairs.append((b, g)))
-    pairs.sort(key=lambda p: p[0]["seed"])
-    summary = summarise(pairs)
+    run_pairs(tasks, workers or workers_default(),
+              lambda _k, _s, b, g, f: done.append((b, g, f)))
+    done.sort(key=lambda d: d[0]["seed"])
+    pairs = [(b, g) for b, g, _ in done]
+    free = [f for _, _, f in done]
+    summary = summarise(pairs, free)
     print(format_summary(cfg, summary))
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     traces = {}
@@ -54,9 +57,9 @@ def run_demo(cfg: Config, seeds: int, out_dir: Path, workers: int | None,
         run_arm(cfg, 1, guided, trace=tr)
         traces[guided] = tr
     path = out_dir / "demo.png"
-    _plot(cfg, pairs, traces, path)
-    print(f"\nplot: {path}  (left: fuel per vehicle by seed; right: speed of ramp vehicles "
-          "against distance to the gore, seed 1)")
+    _plot(cfg, pairs, free, traces, path)
+    print(f"\nplot: {path}  (left: fuel per vehicle by seed, baseline, guided and free flow; "
+          "right: speed of ramp vehicles against distance to the gore, seed 1)")
     return 0
 
 
@@ -68,7 +71,8 @@ def config_for_loop() -> Config:
 
 
 def _plot(cfg: Config, pairs: list[tuple[dict[str, Any], dict[str, Any]]],
-          traces: dict[bool, dict[str, list[tuple[Any, ...]]]], path: Path) -> None:
+          free: list[dict[str, Any]], traces: dict[bool, dict[str, list[tuple[Any, ...]]]],
+          path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -76,14 +80,15 @@ def _plot(cfg: Config, pairs: list[tuple[dict[str, Any], dict[str, Any]]],
 
     fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(15, 4.4), dpi=100)
     seeds = [b["seed"] for b, _ in pairs]
-    w = 0.38
-    ax1.bar([s - w / 2 for s in seeds], [b["fuel_g"] / b["set_size"] for b, _ in pairs], w,
-            label="baseline")
-    ax1.bar([s + w / 2 for s in seeds], [g["fuel_g"] / g["set_size"] for _, g in pairs], w,
-            label="guided")
+    w = 0.27
+    for k, (label, rows) in enumerate((("baseline", [b for b, _ in pairs]),
+                                       ("guided", [g for _, g in pairs]),
+                                       ("free flow", free))):
+        ax1.bar([s + (k - 1) * w for s in seeds], [r["fuel_g"] / r["set_size"] for r in rows],
+                w, label=label)
     ax1.set_xlabel("seed")
     ax1.set_ylabel("fuel per vehicle of the set (g)")
-    ax1.set_title("fleet fuel, same vehicles in both arms", fontsize=9)
+    ax1.set_title("fleet fuel, the same vehicles in both arms and in free flow", fontsize=9)
     ax1.legend(fontsize=8)
     w0 = cfg.params["sim.warmup_s"]
     w1 = w0 + cfg.params["sim.window_s"]

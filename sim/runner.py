@@ -9,7 +9,8 @@ Measured vehicle set: every vehicle *scheduled* to depart in the window [warmup,
 Both arms run until every vehicle of the set has arrived (or drain_max_s after the window), so a
 vehicle that waits longer, queues or crawls in one arm is counted in full there. A vehicle held
 back at insertion (the ramp queue reaching back past the network's start) idles: its wait is
-charged at the emission model's idle fuel rate.
+charged at the emission model's idle fuel rate. A vehicle that halts on the road (sim/arm.py
+STOP_SPEED_MPS) is a stopped vehicle; its time stopped is summed per arm.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import dataclasses
 import math
 import subprocess
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
@@ -74,6 +75,8 @@ class VehicleRecord:
     braking: bool = False
     min_ttc_s: float = math.inf
     advised: bool = False
+    moved: bool = False     # has reached STOP_SPEED_MPS on the road
+    stopped_s: float = 0.0  # time on the road below STOP_SPEED_MPS after that
 
 
 @dataclasses.dataclass
@@ -100,6 +103,10 @@ class ArmResult:
     collisions: int
     teleports: int
     hard_brakes: int
+    ramp_stopped: int          # ramp vehicles of the set that came to a halt on the road
+    main_stopped: int          # mainline vehicles of the set that did
+    ramp_time_stopped_s: float  # their total time stopped
+    main_time_stopped_s: float
     min_ttc_s: float
     advised_vehicles: int
     advice_count: int
@@ -163,15 +170,18 @@ def summarise_arm(sim: ArmSim, cfg: Config, seed: int, guided: bool) -> ArmResul
 
 def run_arm(cfg: Config, seed: int, guided: bool, *, prepared: PreparedRun | None = None,
             backend: str = "libsumo", workdir: Path | None = None,
-            trace: dict[str, list[tuple[Any, ...]]] | None = None) -> ArmResult:
+            trace: dict[str, list[tuple[Any, ...]]] | None = None,
+            on_step: Callable[[ArmSim], None] | None = None) -> ArmResult:
     """Run one arm. `trace`, when given, collects (time, road, position on it, speed, lane) of
-    every vehicle of the measured set at every step, for tests and plots."""
+    every vehicle of the measured set at every step, for tests and plots; `on_step`, when given,
+    is called with the arm after every step (an extra measurement of one run)."""
     with open_arm(cfg, seed, prepared=prepared, backend=backend, workdir=workdir,
                   trace=trace) as sim:
-        return _loop(sim, cfg, guided, seed)
+        return _loop(sim, cfg, guided, seed, on_step)
 
 
-def _loop(sim: ArmSim, cfg: Config, guided: bool, seed: int) -> ArmResult:
+def _loop(sim: ArmSim, cfg: Config, guided: bool, seed: int,
+          on_step: Callable[[ArmSim], None] | None = None) -> ArmResult:
     """The in-process arm: every guidance cycle the guidance core advises on the snapshot and
     the advised drivers follow it in the same step (sim/twin.py does the same over the bus)."""
     gparams = GuidanceParams.from_config(cfg.params, cfg.site.mainline_speed_limit_mps)
@@ -184,6 +194,8 @@ def _loop(sim: ArmSim, cfg: Config, guided: bool, seed: int) -> ArmResult:
         perception = Perception(cfg, seed)
     while not sim.done():
         sim.step()
+        if on_step is not None:
+            on_step(sim)
         due = guided and sim.cycle_due()
         seen = (perception.observe(sim.snapshot(), sim.t, estimate=due)
                 if perception is not None else None)
@@ -219,6 +231,8 @@ def _summarise(cfg: Config, seed: int, guided: bool, records: dict[str, VehicleR
     main_delay = 0.0
     unfinished = 0
     brakes = 0
+    stopped = {True: 0, False: 0}
+    time_stopped_s = {True: 0.0, False: 0.0}
     min_ttc = math.inf
     for vid in in_set:
         rec = records[vid]
@@ -236,6 +250,9 @@ def _summarise(cfg: Config, seed: int, guided: bool, records: dict[str, VehicleR
         else:
             fuel_main += fuel
         brakes += rec.hard_brakes
+        if rec.stopped_s > 0:
+            stopped[rec.ramp] += 1
+            time_stopped_s[rec.ramp] += rec.stopped_s
         min_ttc = min(min_ttc, rec.min_ttc_s)
         if rec.arrive_s is None:
             unfinished += 1
@@ -263,7 +280,9 @@ def _summarise(cfg: Config, seed: int, guided: bool, records: dict[str, VehicleR
         ramp_queue_mean=mean([float(q) for q in queue_samples]) if queue_samples else 0.0,
         insertion_delay_s=delay, main_insertion_delay_s=main_delay,
         collisions=len(collisions), teleports=teleports,
-        hard_brakes=brakes, min_ttc_s=min_ttc if math.isfinite(min_ttc) else 1e9,
+        hard_brakes=brakes, ramp_stopped=stopped[True], main_stopped=stopped[False],
+        ramp_time_stopped_s=time_stopped_s[True], main_time_stopped_s=time_stopped_s[False],
+        min_ttc_s=min_ttc if math.isfinite(min_ttc) else 1e9,
         advised_vehicles=sum(1 for v in in_set if records[v].advised),
         advice_count=advice_count, sim_end_s=t_end, vehicle_steps=vehicle_steps,
     )

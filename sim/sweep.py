@@ -2,9 +2,11 @@
 
 A sweep is a list of series (e.g. non-cooperative / cooperative) times a list of values of one
 swept key, each point run over N seeds. Every finished pair is appended to runs.jsonl in the
-output folder at once, so a re-run skips what is done. Outputs: runs.csv (one row per arm and
-seed), summary.csv (one row per point), fuel_saving.png (median and interquartile band over
-seeds) and table.md (beside the paper's reported values).
+output folder at once, with its seed's free flow (sim/freeflow.py), so a re-run skips what is
+done (a line without the free flow counts as not done). Outputs: runs.csv (one row per arm and
+seed), summary.csv (one row per point; an interval [lo, hi] as two columns _lo and _hi),
+fuel_saving.png (median and interquartile band over seeds, and the ramp recovery pooled with its
+bootstrap interval) and table.md (beside the paper's reported values).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from rampguide.config import Config, ConfigError
-from sim.compare import run_pairs, saving, summarise
+from sim.compare import fmt_pct, run_pairs, saving, summarise
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,12 +108,8 @@ PRESETS: dict[str, Sweep] = {
         axis_key="sim.ramp_vph", axis_label="ramp demand (veh/h)",
         values=(100, 200, 300, 400, 600),
         series=(Series("paper", {"guidance.mode": "paper"}),
-                Series("paper, mapping 50 m", {"guidance.mode": "paper",
-                                               "guidance.mapping_window_m": 50.0}),
-                Series("all", {"guidance.mode": "all"}),
                 Series("gap", {"guidance.mode": "gap"}),
-                Series("gap, advising R3", {"guidance.mode": "gap",
-                                            "guidance.advise_in_r3": "always"})),
+                Series("plan", {"guidance.mode": "plan"})),
         fixed={"sim.mainline_vph": 2000.0},
         paper={},
     ),
@@ -184,19 +182,28 @@ def point_key(series: Series, axis_key: str, value: float) -> str:
     return json.dumps({"series": series.label, axis_key: value}, sort_keys=True)
 
 
-def _load_done(path: Path) -> dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]]:
-    done: dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]] = {}
+Arm = dict[str, Any]
+Done = dict[tuple[str, int], tuple[Arm, Arm]]   # (point, seed) -> (baseline, guided)
+Free = dict[tuple[str, int], Arm]               # (point, seed) -> that seed's free flow
+
+
+def _load_done(path: Path) -> tuple[Done, Free]:
+    """The finished pairs of a store and their free flows. A line cut short by an interrupted
+    run, or one written without the free flow, is left out: that pair is simply run again."""
+    done: Done = {}
+    free: Free = {}
     if not path.exists():
-        return done
+        return done, free
     with open(path) as fh:
         for line in fh:
             try:
                 row = json.loads(line)
-                done[(row["point"], int(row["seed"]))] = (row["baseline"], row["guided"])
+                key = (row["point"], int(row["seed"]))
+                pair, f = (row["baseline"], row["guided"]), row["free"]
             except (ValueError, KeyError, TypeError):
-                # A line cut short by an interrupted run: that pair is simply run again.
                 continue
-    return done
+            done[key], free[key] = pair, f
+    return done, free
 
 
 class SweepResult(NamedTuple):
@@ -210,7 +217,7 @@ def run_sweep(cfg: Config, sweep: Sweep, seeds: int, out_dir: Path, workers: int
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "config.toml").write_text(cfg.to_toml())
     store = out_dir / "runs.jsonl"
-    done = _load_done(store)
+    done, free = _load_done(store)
     values = tuple(values) if values is not None else sweep.values
     base_cfg = cfg.with_overrides(sweep.fixed) if sweep.fixed else cfg
     tasks = []
@@ -233,10 +240,12 @@ def run_sweep(cfg: Config, sweep: Sweep, seeds: int, out_dir: Path, workers: int
             with open(store, "a") as fh:
                 fh.write("\n")
     with open(store, "a") as fh:
-        def on_done(key: str, seed: int, b: dict[str, Any], g: dict[str, Any]) -> None:
-            fh.write(json.dumps({"point": key, "seed": seed, "baseline": b, "guided": g}) + "\n")
+        def on_done(key: str, seed: int, b: Arm, g: Arm, f: Arm) -> None:
+            fh.write(json.dumps({"point": key, "seed": seed, "baseline": b, "guided": g,
+                                 "free": f}) + "\n")
             fh.flush()
             done[(key, seed)] = (b, g)
+            free[(key, seed)] = f
 
         run_pairs(tasks, workers, on_done, progress=progress, label=f"sweep {sweep.name}")
 
@@ -244,22 +253,34 @@ def run_sweep(cfg: Config, sweep: Sweep, seeds: int, out_dir: Path, workers: int
     for series in sweep.series:
         for value in values:
             key = point_key(series, sweep.axis_key, value)
-            pairs = [done[(key, s)] for s in range(first_seed, first_seed + seeds)]
-            summary = summarise(pairs)
+            seed_range = range(first_seed, first_seed + seeds)
+            summary = summarise([done[(key, s)] for s in seed_range],
+                                [free[(key, s)] for s in seed_range])
             rows.append({"series": series.label, "value": value, **summary})
     kept = kept_rows(sweep, done, range(first_seed, first_seed + seeds), values)
     _write_outputs(sweep, rows, kept, done, out_dir, seeds, first_seed, values)
     return SweepResult(rows, kept)
 
 
+def csv_row(row: dict[str, Any]) -> dict[str, Any]:
+    """A summary row for a CSV file: an interval [lo, hi] under key becomes key_lo, key_hi."""
+    out: dict[str, Any] = {}
+    for k, v in row.items():
+        if isinstance(v, list | tuple):
+            out[f"{k}_lo"], out[f"{k}_hi"] = v
+        else:
+            out[k] = v
+    return out
+
+
 def _write_outputs(sweep: Sweep, rows: list[dict[str, Any]], kept: list[dict[str, Any]],
-                   done: dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]],
-                   out_dir: Path, seeds: int, first_seed: int,
+                   done: Done, out_dir: Path, seeds: int, first_seed: int,
                    values: Sequence[float]) -> None:
+    flat = [csv_row(r) for r in rows]
     with open(out_dir / "summary.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0].keys()))
+        w = csv.DictWriter(fh, fieldnames=list(flat[0].keys()))
         w.writeheader()
-        w.writerows(rows)
+        w.writerows(flat)
     with open(out_dir / "runs.csv", "w", newline="") as fh:
         writer = None
         for series in sweep.series:
@@ -284,8 +305,8 @@ def _write_outputs(sweep: Sweep, rows: list[dict[str, Any]], kept: list[dict[str
 REFERENCE = "ground truth"
 
 
-def kept_rows(sweep: Sweep, done: dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]],
-              seeds: Sequence[int], values: Sequence[float]) -> list[dict[str, Any]]:
+def kept_rows(sweep: Sweep, done: Done, seeds: Sequence[int],
+              values: Sequence[float]) -> list[dict[str, Any]]:
     """Share of the reference series' saving ("ground truth": guidance seeing the simulation's
     exact states) that each other series keeps, paired seed by seed: pooled over seeds (total
     fuel) for the fleet and the ramp vehicles, and the mean per-seed saving with a 95 % interval
@@ -359,13 +380,15 @@ def kept_table(rows: list[dict[str, Any]]) -> str:
 
 def plot_sweep(sweep: Sweep, rows: list[dict[str, Any]], path: Path) -> None:
     """Fleet fuel saving (eq. 7, all vehicles of the set) and the ramp vehicles' own saving,
-    median and interquartile band over seeds, with the paper's reported values in words."""
+    median and interquartile band over seeds, with the paper's reported values in words; and
+    the ramp vehicles' recovery (share of their avoidable fuel saved), pooled over the seeds
+    with its paired bootstrap 95 % interval."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), dpi=110)
+    fig, axes = plt.subplots(1, 3, figsize=(17, 4.6), dpi=110)
     for ax, prefix, what in ((axes[0], "fuel_saving", "fleet (all vehicles of the set)"),
                              (axes[1], "ramp_fuel_saving", "ramp vehicles only")):
         for series in sweep.series:
@@ -383,6 +406,22 @@ def plot_sweep(sweep: Sweep, rows: list[dict[str, Any]], path: Path) -> None:
         ax.set_title(what, fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
+    ax = axes[2]
+    for series in sweep.series:
+        pts = [r for r in rows if r["series"] == series.label]
+        x = [r["value"] for r in pts]
+        (line,) = ax.plot(x, [100 * r["ramp_recovery_pooled"] for r in pts], marker="o",
+                          label=f"{series.label} (pooled)")
+        ax.fill_between(x, [100 * r["ramp_recovery_ci95"][0] for r in pts],
+                        [100 * r["ramp_recovery_ci95"][1] for r in pts], alpha=0.2,
+                        color=line.get_color(), label=f"{series.label} (95 % interval)")
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_xlabel(sweep.axis_label)
+    ax.set_ylabel("ramp recovery: saving / avoidable fuel (%)")
+    ax.set_title("ramp vehicles: share of the fuel above free flow that guidance saves",
+                 fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
     n = rows[0]["runs"] if rows else 0
     fig.suptitle(f"{sweep.title}; {n} seeds per point", fontsize=10)
     if sweep.paper:
@@ -396,22 +435,30 @@ def plot_sweep(sweep: Sweep, rows: list[dict[str, Any]], path: Path) -> None:
 def markdown_table(sweep: Sweep, rows: list[dict[str, Any]], seeds: int) -> str:
     out = [f"### {sweep.title}", "",
            f"{seeds} seeds per point; fuel saving by equation 7 over the same vehicle set; "
-           "median with the interquartile range over seeds.", ""]
+           "median with the interquartile range over seeds; pooled: total fuel over the seeds, "
+           "with a paired bootstrap 95 % interval. Avoidable: baseline fuel above free flow (the "
+           "same vehicles with the other stream off the road); recovery: the saving's share of "
+           "it. Stops: vehicles that came to a halt, total over the seeds.", ""]
     if sweep.paper:
         out.append("The paper reports (text of section 4.2; its figures carry no numbers): ")
         out += [f"- {k}: {v}" for k, v in sweep.paper.items()]
         out.append("")
     out.append(f"| series | {sweep.axis_label} | fuel saving median | IQR | ramp vehicles' "
-               "saving | baseline g/veh | "
+               "saving | fleet saving pooled (95 % interval) | avoidable ramp g/veh | ramp "
+               "recovery pooled | ramp stops (base / guided) | baseline g/veh | "
                "guided g/veh | ramp travel s (base / guided) | mainline time loss s "
                "(base / guided) | hard brakes (base / guided) | collisions (base / guided) | "
                "teleports (base / guided) |")
-    out.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    out.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
+        lo, hi = r["fuel_saving_ci95"]
         out.append(
             f"| {r['series']} | {r['value']:g} | {100 * r['fuel_saving_median']:+.1f}% | "
             f"{100 * r['fuel_saving_p25']:+.1f}% .. {100 * r['fuel_saving_p75']:+.1f}% | "
             f"{100 * r['ramp_fuel_saving_median']:+.1f}% | "
+            f"{fmt_pct(r['fuel_saving_pooled'])} ({fmt_pct(lo)} .. {fmt_pct(hi)}) | "
+            f"{r['ramp_avoidable_fuel_g_per_veh']:.1f} | {fmt_pct(r['ramp_recovery_pooled'], 0)} | "
+            f"{r['ramp_stops_baseline']} / {r['ramp_stops_guided']} | "
             f"{r['baseline_fuel_g_per_veh']:.1f} | {r['guided_fuel_g_per_veh']:.1f} | "
             f"{r['ramp_travel_time_s_baseline']:.1f} / {r['ramp_travel_time_s_guided']:.1f} | "
             f"{r['mainline_time_loss_s_baseline']:.2f} / {r['mainline_time_loss_s_guided']:.2f}"

@@ -168,7 +168,7 @@ def test_guided_arm_saves_fuel_where_the_baseline_ramp_starts_to_congest():
     pairs = []
     tasks = [(rv, config.load(overrides=[f"sim.ramp_vph={rv}"]), seed)
              for rv in (300, 400) for seed in range(1, 11)]
-    run_pairs(tasks, workers_default(), lambda _k, _s, b, g: pairs.append((b, g)),
+    run_pairs(tasks, workers_default(), lambda _k, _s, b, g, _f: pairs.append((b, g)),
               progress=False)
     base = sum(b["fuel_g"] for b, _ in pairs)
     guided = sum(g["fuel_g"] for _, g in pairs)
@@ -202,7 +202,7 @@ def test_sweep_writes_its_outputs_and_resumes(tmp_path):
     assert len(lines) == 4
     again = run_sweep(cfg, sweep, 2, tmp_path, workers=1, progress=False).rows
     assert len(store.read_text().splitlines()) == 4  # nothing ran again
-    assert again == rows
+    assert json.dumps(again) == json.dumps(rows)  # equal, nan (an undefined recovery) too
     # An interrupted run: one pair missing and a line cut in half.
     store.write_text("\n".join(lines[:3]) + "\n" + lines[3][:40])
     run_sweep(cfg, sweep, 2, tmp_path, workers=1, progress=False)
