@@ -262,8 +262,10 @@ def _limit(base: Sequence[Arm], guided: Sequence[Arm], free: Sequence[Arm]) -> d
     fleet_recovery = pooled_ratio(b_fleet - g_fleet, b_fleet - f_fleet)
     ramp_recovery = pooled_ratio(b_ramp - g_ramp, b_ramp - f_ramp)
     per_seed_saving = [saving(b, g) for b, g in zip(b_fleet, g_fleet, strict=True)]
-    capacity_vph = _q((merge_capacity_vph(f["gore_passages_s"], f["window_start_s"],
-                                          f["window_s"]) for f in free), 50)
+    gap_vph = _q((merge_capacity_vph(f["gore_passages_s"], f["window_start_s"],
+                                     f["window_s"]) for f in free), 50)
+    road_vph = _q((f["downstream_capacity_vph"] - f["mainline_flow_vph"] for f in free), 50)
+    capacity_vph = min(gap_vph, road_vph) if free else float("nan")
     ramp_vph = free[0]["ramp_vph"] if free else float("nan")
     return {
         "freeflow_fuel_g_per_veh": _per_veh(free),
@@ -285,6 +287,10 @@ def _limit(base: Sequence[Arm], guided: Sequence[Arm], free: Sequence[Arm]) -> d
         "ramp_fuel_saving_ci95": bootstrap_ci(ramp_saving, n),
         "ramp_recovery_ci95": bootstrap_ci(ramp_recovery, n),
         "merge_capacity_vph": capacity_vph,
+        "merge_capacity_gap_acceptance_vph": gap_vph,
+        "merge_capacity_downstream_vph": road_vph,
+        "downstream_capacity_vph": _q((f["downstream_capacity_vph"] for f in free), 50),
+        "mainline_flow_vph": _q((f["mainline_flow_vph"] for f in free), 50),
         "ramp_demand_over_capacity": (ramp_vph / capacity_vph if capacity_vph > 0
                                       else math.inf),
         "ramp_stops_freeflow": int(col(free, "ramp_stopped").sum()),
@@ -345,15 +351,20 @@ def _ci(pair: Sequence[float], digits: int = 1) -> str:
 
 
 def capacity_line(cfg: Config, s: dict[str, Any]) -> str:
-    """One line: the ramp demand against the merge's estimated gap-acceptance capacity, and
-    whether it exceeds it (so that part of the delay is unavoidable whatever the advice)."""
+    """One line: the ramp demand against the merge's estimated capacity (the smaller of its
+    gap-acceptance and downstream-road bounds), and whether it exceeds it (so that part of the
+    delay is unavoidable whatever the advice)."""
     ratio = s["ramp_demand_over_capacity"]
     verdict = ("above it: part of the delay is unavoidable whatever the advice" if ratio > 1
-               else "below it: the gaps can carry the ramp demand on average")
-    return (f"merge capacity by gap acceptance (t_c {T_CRITICAL_S:.1f} s, "
-            f"t_f {T_FOLLOW_UP_S:.1f} s, median over seeds) {s['merge_capacity_vph']:.0f} veh/h; "
-            "ramp demand "
-            f"{cfg.params['sim.ramp_vph']:g} veh/h is {ratio:.2f} of it, {verdict}")
+               else "below it: the merge can carry the ramp demand on average")
+    bounds = ""
+    if "merge_capacity_gap_acceptance_vph" in s:
+        bounds = (f" (gap acceptance, t_c {T_CRITICAL_S:.1f} s, t_f {T_FOLLOW_UP_S:.1f} s: "
+                  f"{s['merge_capacity_gap_acceptance_vph']:.0f}; the road downstream, "
+                  f"{s['downstream_capacity_vph']:.0f} less the mainline's "
+                  f"{s['mainline_flow_vph']:.0f}: {s['merge_capacity_downstream_vph']:.0f})")
+    return (f"merge capacity, median over seeds, {s['merge_capacity_vph']:.0f} veh/h{bounds}; "
+            f"ramp demand {cfg.params['sim.ramp_vph']:g} veh/h is {ratio:.2f} of it, {verdict}")
 
 
 def avoidable_lines(cfg: Config, s: dict[str, Any]) -> list[str]:

@@ -8,10 +8,13 @@ vehicles (ids, scheduled departures, speed factors) of the baseline and guided a
 checked before the runs. The ramp vehicles' free-flow fuel, travel time and stops come from the
 first run, the mainline vehicles' from the second.
 
-Merge capacity: the mainline-only run records when the outer-lane mainline vehicles (lane 0 of
-main_up, next to the ramp) pass the gore (station 0, the end of main_up). By gap acceptance a
-headway h between two consecutive vehicles takes n(h) = floor((h - t_c) / t_f) + 1 merging cars
-(none below t_c); the capacity is the sum of n over the measured window divided by its length.
+Merge capacity, two bounds: by gap acceptance, the mainline-only run records when the
+outer-lane mainline vehicles (lane 0 of main_up, next to the ramp) pass the gore (station 0, the
+end of main_up), and a headway h between two consecutive vehicles takes
+n(h) = floor((h - t_c) / t_f) + 1 merging cars (none below t_c), summed over the measured window
+and divided by its length; by the road downstream, what its lanes carry at most
+(lane_capacity_vph) less the mainline flow of the mainline-only run. The merge's capacity is the
+smaller.
 
 A seed's free flow is cached in process and on disk (CACHE_DIR, one JSON file per seed), keyed by
 a hash of what an unguided run depends on: the site, every sim.* parameter and the seed (not the
@@ -133,6 +136,22 @@ def merge_capacity_vph(passages_s: Sequence[float], window_start_s: float, windo
     return cars / window_s * 3600.0
 
 
+def lane_capacity_vph(params: dict[str, Any], speed_limit_mps: float) -> float:
+    """The most one lane of the simulated drivers carries: the IDM equilibrium flow
+    v / (length + s_e(v)), s_e(v) = (minGap + v tau) / sqrt(1 - (v / v0)^4), at its best speed
+    (about 17 m/s at 100 km/h with tau 1 s), v0 the limit at the mean speed factor of 1. Past
+    it the lane cannot take more, whatever the merging cars do; a lane that has broken down
+    discharges less (SUMO's IDM queue: about 2 100 veh/h against 2 350)."""
+    tau, s0 = params["sim.vtype.tau_s"], params["sim.vtype.min_gap_m"]
+    length = params["sim.vtype.length_m"]
+    best = 0.0
+    for i in range(1, 1000):
+        v = speed_limit_mps * i / 1000.0
+        s_e = (s0 + v * tau) / math.sqrt(1.0 - (v / speed_limit_mps) ** 4)
+        best = max(best, v / (length + s_e))
+    return best * 3600.0
+
+
 @lru_cache(maxsize=1)
 def _code_version() -> str:
     """The SUMO version and a hash of UNGUIDED_SOURCES."""
@@ -179,6 +198,9 @@ def _entry(cfg: Config, seed: int, ramp: ArmResult, main: ArmResult,
         "unfinished": ramp.unfinished + main.unfinished,
         "window_start_s": p["sim.warmup_s"], "window_s": p["sim.window_s"],
         "gore_passages_s": passages_s,
+        "mainline_flow_vph": main.throughput_vph,
+        "downstream_capacity_vph": cfg.site.mainline_lanes * lane_capacity_vph(
+            p, cfg.site.mainline_speed_limit_mps),
     }
 
 

@@ -47,11 +47,13 @@ def _arm(seed: int, fuel_g: float, ramp_g: float, guided: bool = False) -> dict:
     return arm
 
 
-def _free(seed: int, fuel_g: float, ramp_g: float, passages_s: list[float]) -> dict:
+def _free(seed: int, fuel_g: float, ramp_g: float, passages_s: list[float],
+          mainline_flow_vph: float = 1000.0) -> dict:
     return {"seed": seed, "ramp_vph": 400.0, "fuel_g": fuel_g, "fuel_g_ramp": ramp_g,
             "set_size": 10, "set_ramp": 5, "ramp_travel_time_s": 40.0,
             "main_travel_time_s": 50.0, "ramp_stopped": 0, "main_stopped": 0, "unfinished": 0,
-            "window_start_s": 0.0, "window_s": 10.0, "gore_passages_s": passages_s}
+            "window_start_s": 0.0, "window_s": 10.0, "gore_passages_s": passages_s,
+            "mainline_flow_vph": mainline_flow_vph, "downstream_capacity_vph": 3000.0}
 
 
 def test_recovery_is_the_saving_over_what_was_avoidable():
@@ -269,3 +271,26 @@ def test_compare_json_reports_the_limit(short_runs, monkeypatch, capsys, tmp_pat
     assert s["ramp_stops_baseline"] >= 6          # seed 2 of SHORT alone stops 6 ramp vehicles
     assert s["ramp_demand_over_capacity"] == pytest.approx(600.0 / s["merge_capacity_vph"])
     assert len(list(tmp_path.glob("*.json"))) == 2   # one free-flow entry per seed
+
+
+def test_merge_capacity_is_the_smaller_of_gap_acceptance_and_the_road_downstream():
+    pairs = [(_arm(1, 100, 20), _arm(1, 96, 17, guided=True))]
+    # gap acceptance 1800 veh/h; the road downstream 3000 less a mainline of 2700: 300 veh/h
+    s = summarise(pairs, [_free(1, 80, 10, [0.0, 1.5, 4.0, 10.0], mainline_flow_vph=2700.0)])
+    assert s["merge_capacity_gap_acceptance_vph"] == pytest.approx(1800.0)
+    assert s["merge_capacity_downstream_vph"] == pytest.approx(300.0)
+    assert s["merge_capacity_vph"] == pytest.approx(300.0)
+    assert s["ramp_demand_over_capacity"] == pytest.approx(400 / 300)
+
+
+def test_lane_capacity_is_the_idm_equilibrium_flow_at_its_best_speed():
+    params = config.load().params
+    c = freeflow.lane_capacity_vph(params, 100 / 3.6)
+    # One IDM lane at 100 km/h, tau 1 s, minGap 2.5 m, 5 m cars: about 2 350 veh/h, less than
+    # the 2 830 veh/h of spacing at the standstill-plus-headway gap at full speed, more than
+    # the flow at 90 % of the limit (where the free-road term widens the gap).
+    assert 2300 < c < 2400
+    v = 0.9 * 100 / 3.6
+    s_e = (2.5 + v) / math.sqrt(1 - 0.9 ** 4)
+    assert c > v / (5 + s_e) * 3600
+    assert freeflow.lane_capacity_vph(params, 60 / 3.6) < c
