@@ -273,7 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
                                        "and a baseline-against-guided comparison over a few "
                                        "seeds: prints summaries and writes plots")
     _config_args(demo)
-    demo.add_argument("--seeds", type=int, default=6)
+    demo.add_argument("--seeds", type=int, default=20)
     demo.add_argument("--out", type=Path, default=Path("out") / "demo")
     demo.add_argument("--workers", type=int, default=None)
     demo.add_argument("--no-loop", action="store_true",

@@ -41,11 +41,36 @@ def fuel_saving(base: ArmResult, guided: ArmResult) -> float:
     return saving(base.fuel_g, guided.fuel_g)
 
 
+# A recovery is reported only where the avoidable fuel is at least this share of the baseline's
+# fuel: below it the ratio divides by next to nothing (at light demand free flow burns about as
+# much as the baseline, or more: a car held behind a slower one burns less than alone; and
+# guided drivers, who accelerate more gently than SUMO's, can burn less than free flow).
+MIN_AVOIDABLE_SHARE = 0.05
+
+
 def recovery(base_g: float, guided_g: float, free_g: float) -> float:
     """Share of the avoidable fuel (baseline - free flow) that guidance saves:
-    (baseline - guided) / (baseline - free flow); nan when nothing was avoidable."""
+    (baseline - guided) / (baseline - free flow); nan when less than MIN_AVOIDABLE_SHARE of the
+    baseline was avoidable."""
     avoidable = base_g - free_g
-    return (base_g - guided_g) / avoidable if avoidable > 0 else float("nan")
+    return ((base_g - guided_g) / avoidable if avoidable > MIN_AVOIDABLE_SHARE * base_g
+            else float("nan"))
+
+
+def pooled_recovery(base_g: Sequence[float], guided_g: Sequence[float],
+                    free_g: Sequence[float]) -> Callable[[np.ndarray], np.ndarray]:
+    """The statistic sum(baseline - guided) / sum(baseline - free flow) over the seeds of each
+    row of an index matrix; nan where the avoidable sum is under MIN_AVOIDABLE_SHARE of the
+    baseline's."""
+    b, g, f = (np.asarray(x, dtype=float) for x in (base_g, guided_g, free_g))
+
+    def stat(idx: np.ndarray) -> np.ndarray:
+        saved, avoid, total = (b - g)[idx].sum(axis=1), (b - f)[idx].sum(axis=1), b[idx].sum(
+            axis=1)
+        ok = avoid > MIN_AVOIDABLE_SHARE * total
+        return np.divide(saved, avoid, out=np.full(saved.shape, np.nan), where=ok)
+
+    return stat
 
 
 def _pair_task(args: tuple[Any, Config, int, str]) -> tuple[Any, int, Arm, Arm, Arm]:
@@ -259,8 +284,8 @@ def _limit(base: Sequence[Arm], guided: Sequence[Arm], free: Sequence[Arm]) -> d
     b_ramp, g_ramp, f_ramp = (col(rows, "fuel_g_ramp") for rows in (base, guided, free))
     fleet_saving = pooled_ratio(b_fleet - g_fleet, b_fleet)
     ramp_saving = pooled_ratio(b_ramp - g_ramp, b_ramp)
-    fleet_recovery = pooled_ratio(b_fleet - g_fleet, b_fleet - f_fleet)
-    ramp_recovery = pooled_ratio(b_ramp - g_ramp, b_ramp - f_ramp)
+    fleet_recovery = pooled_recovery(b_fleet, g_fleet, f_fleet)
+    ramp_recovery = pooled_recovery(b_ramp, g_ramp, f_ramp)
     per_seed_saving = [saving(b, g) for b, g in zip(b_fleet, g_fleet, strict=True)]
     gap_vph = _q((merge_capacity_vph(f["gore_passages_s"], f["window_start_s"],
                                      f["window_s"]) for f in free), 50)
@@ -356,7 +381,8 @@ def capacity_line(cfg: Config, s: dict[str, Any]) -> str:
     delay is unavoidable whatever the advice)."""
     ratio = s["ramp_demand_over_capacity"]
     verdict = ("above it: part of the delay is unavoidable whatever the advice" if ratio > 1
-               else "below it: the merge can carry the ramp demand on average")
+               else "below it: the merge can carry the ramp demand on average until it "
+               "breaks down, and then it discharges less (docs/EVALUATION.md, Figure 9)")
     bounds = ""
     if "merge_capacity_gap_acceptance_vph" in s:
         bounds = (f" (gap acceptance, t_c {T_CRITICAL_S:.1f} s, t_f {T_FOLLOW_UP_S:.1f} s: "
@@ -371,8 +397,8 @@ def avoidable_lines(cfg: Config, s: dict[str, Any]) -> list[str]:
     """The summary's block "what is avoidable": the free flow, the avoidable fuel, how much of
     it guidance recovers, the capacity line, the bootstrap intervals and the stops."""
     n = s["runs"]
-    nothing_avoidable = (s["ramp_avoidable_fuel_g_per_veh"] <= 0
-                         or s["fleet_avoidable_share"] <= 0)
+    nothing_avoidable = (s["ramp_recovery_pooled"] != s["ramp_recovery_pooled"]
+                         or s["fleet_recovery_pooled"] != s["fleet_recovery_pooled"])
     lines = [
         "  what is avoidable (free flow: the same vehicles with the other stream off the road, "
         "unguided)",
@@ -388,8 +414,9 @@ def avoidable_lines(cfg: Config, s: dict[str, Any]) -> list[str]:
         f"{fmt_pct(s['fleet_recovery_median'], 0)} median",
     ] + ([
         "    (free flow is no fuel floor: alone on the road vehicles keep their desired speed, "
-        "which burns more than following slower traffic; where the baseline burns no more, "
-        "nothing is avoidable and the recovery is n/a)"] if nothing_avoidable else []) + [
+        "which burns more than following slower traffic; where less than "
+        f"{MIN_AVOIDABLE_SHARE:.0%} of the baseline's fuel is avoidable the recovery is n/a)"]
+        if nothing_avoidable else []) + [
         f"    {capacity_line(cfg, s)}",
         f"    95 % intervals, paired bootstrap over the {n} seeds:",
         f"      fleet saving pooled {fmt_pct(s['fuel_saving_pooled'])} "

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from rampguide.config import Config, ConfigError
-from sim.compare import fmt_pct, run_pairs, saving, summarise
+from sim.compare import MIN_AVOIDABLE_SHARE, fmt_pct, run_pairs, saving, summarise
 
 
 @dataclasses.dataclass(frozen=True)
@@ -378,6 +378,9 @@ def kept_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out) + "\n"
 
 
+RECOVERY_AXIS_PCT = (-100.0, 150.0)
+
+
 def plot_sweep(sweep: Sweep, rows: list[dict[str, Any]], path: Path) -> None:
     """Fleet fuel saving (eq. 7, all vehicles of the set) and the ramp vehicles' own saving,
     median and interquartile band over seeds, with the paper's reported values in words; and
@@ -415,10 +418,21 @@ def plot_sweep(sweep: Sweep, rows: list[dict[str, Any]], path: Path) -> None:
         ax.fill_between(x, [100 * r["ramp_recovery_ci95"][0] for r in pts],
                         [100 * r["ramp_recovery_ci95"][1] for r in pts], alpha=0.2,
                         color=line.get_color(), label=f"{series.label} (95 % interval)")
+        # Recoveries far outside [-100 %, 150 %] (guidance losing many times what was
+        # avoidable) are written at the panel's edge instead of squashing the rest.
+        for r in pts:
+            y = 100 * r["ramp_recovery_pooled"]
+            if y == y and not RECOVERY_AXIS_PCT[0] <= y <= RECOVERY_AXIS_PCT[1]:
+                edge = min(max(y, RECOVERY_AXIS_PCT[0]), RECOVERY_AXIS_PCT[1])
+                ax.annotate(f"{y:+.0f} %", (r["value"], edge), fontsize=7, ha="center",
+                            va="bottom" if y < 0 else "top", color=line.get_color())
     ax.axhline(0, color="k", lw=0.8)
+    ax.axhline(50, color="k", lw=0.6, ls=":")
+    ax.set_ylim(*RECOVERY_AXIS_PCT)
     ax.set_xlabel(sweep.axis_label)
     ax.set_ylabel("ramp recovery: saving / avoidable fuel (%)")
-    ax.set_title("ramp vehicles: share of the fuel above free flow that guidance saves",
+    ax.set_title("ramp vehicles: share of the fuel above free flow saved\n"
+                 f"(no point where under {MIN_AVOIDABLE_SHARE:.0%} of it is avoidable)",
                  fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)

@@ -180,6 +180,17 @@ def test_guided_arm_finishes_every_vehicle(step_s):
     assert res.unfinished == 0 and res.teleports == 0 and res.collisions == 0
 
 
+def test_guided_arm_finishes_where_mode_gap_strands_vehicles():
+    """The default window at ramp 400 veh/h and 0.1 s steps, seed 2: the mainline ends up in a
+    queue's even discharge (23.5 m/s, 1.85 s apart) that a car standing at the end of R3 can
+    never enter; mode gap leaves 11 vehicles of the set on the road there, mode plan none."""
+    from sim.runner import run_arm
+
+    cfg = CFG.with_overrides({"sim.ramp_vph": 400.0, "sim.step_s": 0.1})
+    res = run_arm(cfg, 2, True)
+    assert res.unfinished == 0 and res.collisions == 0
+
+
 def test_guided_arm_over_capacity_strands_no_more_vehicles_than_the_baseline():
     """Ramp 800 veh/h at 0.1 s steps is more than this merge carries (the baseline itself
     leaves vehicles of the set on the road when the run ends): guidance must not make it
