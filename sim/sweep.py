@@ -429,6 +429,13 @@ def plot_sweep(sweep: Sweep, rows: list[dict[str, Any]], path: Path) -> None:
     ax.axhline(0, color="k", lw=0.8)
     ax.axhline(50, color="k", lw=0.6, ls=":")
     ax.set_ylim(*RECOVERY_AXIS_PCT)
+    xs = [r["value"] for r in rows]
+    if xs:
+        pad = 0.05 * (max(xs) - min(xs) or 1.0)
+        ax.set_xlim(min(xs) - pad, max(xs) + pad)
+    if not any(r["ramp_recovery_pooled"] == r["ramp_recovery_pooled"] for r in rows):
+        ax.text(0.5, 0.5, "free flow leaves nothing to recover\nat any point of this sweep",
+                transform=ax.transAxes, ha="center", va="center", fontsize=9)
     ax.set_xlabel(sweep.axis_label)
     ax.set_ylabel("ramp recovery: saving / avoidable fuel (%)")
     ax.set_title("ramp vehicles: share of the fuel above free flow saved\n"
