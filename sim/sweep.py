@@ -21,6 +21,7 @@ from typing import Any, NamedTuple
 
 from rampguide.config import Config, ConfigError
 from sim.compare import MIN_AVOIDABLE_SHARE, fmt_pct, run_pairs, saving, summarise
+from sim.freeflow import FREE_FIELDS, free_flow
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,7 +109,12 @@ PRESETS: dict[str, Sweep] = {
         axis_key="sim.ramp_vph", axis_label="ramp demand (veh/h)",
         values=(100, 200, 300, 400, 600),
         series=(Series("paper", {"guidance.mode": "paper"}),
+                Series("paper, mapping 50 m", {"guidance.mode": "paper",
+                                               "guidance.mapping_window_m": 50.0}),
+                Series("all", {"guidance.mode": "all"}),
                 Series("gap", {"guidance.mode": "gap"}),
+                Series("gap, advising R3", {"guidance.mode": "gap",
+                                            "guidance.advise_in_r3": "always"}),
                 Series("plan", {"guidance.mode": "plan"})),
         fixed={"sim.mainline_vph": 2000.0},
         paper={},
@@ -221,6 +227,7 @@ def run_sweep(cfg: Config, sweep: Sweep, seeds: int, out_dir: Path, workers: int
     values = tuple(values) if values is not None else sweep.values
     base_cfg = cfg.with_overrides(sweep.fixed) if sweep.fixed else cfg
     tasks = []
+    configs: dict[str, Config] = {}
     for series in sweep.series:
         for value in values:
             key = point_key(series, sweep.axis_key, value)
@@ -228,6 +235,7 @@ def run_sweep(cfg: Config, sweep: Sweep, seeds: int, out_dir: Path, workers: int
                 pc = base_cfg.with_overrides({**series.overrides, sweep.axis_key: value})
             except ConfigError as err:
                 raise ConfigError(f"sweep '{sweep.name}', point {key}: {err}") from None
+            configs[key] = pc
             for seed in range(first_seed, first_seed + seeds):
                 if (key, seed) not in done:
                     tasks.append((key, pc, seed))
@@ -254,6 +262,11 @@ def run_sweep(cfg: Config, sweep: Sweep, seeds: int, out_dir: Path, workers: int
         for value in values:
             key = point_key(series, sweep.axis_key, value)
             seed_range = range(first_seed, first_seed + seeds)
+            # A stored free flow may be older than today's measurement of it: summarise with the
+            # current one (from the cache; the arms themselves are kept).
+            for s in seed_range:
+                if any(k not in free[(key, s)] for k in FREE_FIELDS):
+                    free[(key, s)] = free_flow(configs[key], s)
             summary = summarise([done[(key, s)] for s in seed_range],
                                 [free[(key, s)] for s in seed_range])
             rows.append({"series": series.label, "value": value, **summary})
