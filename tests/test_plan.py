@@ -197,7 +197,7 @@ def test_guided_arm_over_capacity_strands_no_more_vehicles_than_the_baseline():
     worse, nor collide."""
     from sim.runner import run_arm
 
-    cfg = _short(800.0, 0.1)
+    cfg = _short(800.0, 0.1).with_overrides({"sim.drain_max_s": 200.0})
     base = run_arm(cfg, 3, False)
     guided = run_arm(cfg, 3, True)
     assert base.unfinished > 0  # the case is over capacity, as stated
