@@ -50,19 +50,16 @@ def _load(args: argparse.Namespace) -> config.Config:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from sim.compare import format_summary, run_pairs, summarise, workers_default
+    from sim.compare import format_summary, run_seeds, summarise, workers_default
 
     cfg = _load(args)
     if args.seeds < 1:
         raise ConfigError(f"--seeds {args.seeds}: must be at least 1")
-    done: list[tuple[dict[str, Any], dict[str, Any], dict[str, Any]]] = []
     tasks = [("compare", cfg, seed) for seed in range(args.first_seed,
                                                        args.first_seed + args.seeds)]
-    run_pairs(tasks, args.workers or workers_default(),
-              lambda _k, _s, b, g, f: done.append((b, g, f)), backend=args.backend,
-              progress=not args.json and sys.stderr.isatty())
-    done.sort(key=lambda d: d[0]["seed"])
-    summary = summarise([(b, g) for b, g, _ in done], [f for _, _, f in done])
+    pairs, free = run_seeds(tasks, args.workers or workers_default(), backend=args.backend,
+                            progress=not args.json and sys.stderr.isatty())
+    summary = summarise(pairs, free)
     if args.json:
         print(json.dumps(_json_safe(summary), indent=2, sort_keys=True))
     else:

@@ -2,7 +2,7 @@
 
 Every pair comes with its seed's free-flow reference (sim/freeflow.py): what is avoidable at all
 (baseline - free flow) and how much of it guidance recovers, with paired bootstrap intervals over
-the seeds and the merge's gap-acceptance capacity beside the ramp demand.
+the seeds and the merge's capacity beside the ramp demand.
 """
 
 from __future__ import annotations
@@ -132,6 +132,18 @@ def run_pairs(tasks: Sequence[tuple[Any, Config, int]], workers: int, on_done: O
         sys.stderr.write("\n")
 
 
+def run_seeds(tasks: Sequence[tuple[Any, Config, int]], workers: int,
+              backend: str = "libsumo", progress: bool = True,
+              ) -> tuple[list[tuple[Arm, Arm]], list[Arm]]:
+    """run_pairs collected for summarise: the (baseline, guided) pairs and their free flows,
+    in seed order."""
+    done: list[tuple[Arm, Arm, Arm]] = []
+    run_pairs(tasks, workers, lambda _k, _s, b, g, f: done.append((b, g, f)), backend=backend,
+              progress=progress)
+    done.sort(key=lambda d: d[0]["seed"])
+    return [(b, g) for b, g, _ in done], [f for _, _, f in done]
+
+
 def _q(xs: Iterable[float], q: float) -> float:
     arr = np.array([x for x in xs if x == x], dtype=float)
     return float(np.percentile(arr, q)) if arr.size else float("nan")
@@ -178,8 +190,8 @@ def bootstrap_ci(stat: Callable[[np.ndarray], np.ndarray], n_seeds: int,
 def pooled_ratio(num: Sequence[float], den: Sequence[float]) -> Callable[[np.ndarray],
                                                                          np.ndarray]:
     """The statistic sum(num) / sum(den) over the seeds of each row of an index matrix (nan
-    where sum(den) <= 0). With num = baseline - guided it is the pooled saving (den = baseline)
-    or the pooled recovery (den = baseline - free flow)."""
+    where sum(den) <= 0). With num = baseline - guided and den = baseline it is the pooled
+    saving."""
     top, bottom = np.asarray(num, dtype=float), np.asarray(den, dtype=float)
 
     def stat(idx: np.ndarray) -> np.ndarray:
@@ -275,7 +287,8 @@ def summarise(pairs: Sequence[tuple[Arm, Arm]], free: Sequence[Arm]) -> dict[str
 def _limit(base: Sequence[Arm], guided: Sequence[Arm], free: Sequence[Arm]) -> dict[str, Any]:
     """What is avoidable (baseline - free flow) and how much guidance recovers of it, pooled over
     the seeds (sums) and as medians of per-seed values; the paired bootstrap intervals; the
-    merge's gap-acceptance capacity (median over seeds) against the ramp demand."""
+    merge's capacity (medians over seeds of its two bounds, the smaller) against the ramp
+    demand."""
     def col(rows: Sequence[Arm], key: str) -> np.ndarray:
         return np.array([r[key] for r in rows], dtype=float)
 

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from rampguide.config import Config
-from sim.compare import format_summary, run_pairs, summarise, workers_default
+from sim.compare import format_summary, run_seeds, summarise, workers_default
 from sim.network import EDGE_MAIN_DOWN, EDGE_MAIN_UP, EDGE_MERGE, EDGE_R1, EDGE_R2
 from sim.runner import run_arm
 
@@ -41,13 +41,8 @@ def run_demo(cfg: Config, seeds: int, out_dir: Path, workers: int | None,
         report_closed_loop(res, config_for_loop())
     print(f"Part 2: {seeds} seeds of baseline against guided merging in SUMO, in-process "
           f"(writes {out_dir}/)", flush=True)
-    done: list[tuple[dict[str, Any], dict[str, Any], dict[str, Any]]] = []
     tasks = [("demo", cfg, seed) for seed in range(1, seeds + 1)]
-    run_pairs(tasks, workers or workers_default(),
-              lambda _k, _s, b, g, f: done.append((b, g, f)))
-    done.sort(key=lambda d: d[0]["seed"])
-    pairs = [(b, g) for b, g, _ in done]
-    free = [f for _, _, f in done]
+    pairs, free = run_seeds(tasks, workers or workers_default())
     summary = summarise(pairs, free)
     print(format_summary(cfg, summary))
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))

@@ -58,10 +58,6 @@ UNGUIDED_SOURCES = tuple(_SIM / name for name in ("arm.py", "runner.py", "networ
                                                    "demand.py", "freeflow.py"))
 
 _MEMO: dict[str, dict[str, Any]] = {}
-# The fields a summary needs of a free-flow entry (an entry stored by an older measurement may
-# lack some: sim/sweep.py then takes the current one).
-FREE_FIELDS = ("fuel_g", "fuel_g_ramp", "ramp_stopped", "gore_passages_s", "mainline_flow_vph",
-               "downstream_capacity_vph")
 
 
 def freeflow_configs(cfg: Config) -> tuple[Config, Config]:

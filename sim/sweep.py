@@ -3,7 +3,8 @@
 A sweep is a list of series (e.g. non-cooperative / cooperative) times a list of values of one
 swept key, each point run over N seeds. Every finished pair is appended to runs.jsonl in the
 output folder at once, with its seed's free flow (sim/freeflow.py), so a re-run skips what is
-done (a line without the free flow counts as not done). Outputs: runs.csv (one row per arm and
+done (a line without the free flow counts as not done); summaries take each seed's free flow
+as measured now, from its cache. Outputs: runs.csv (one row per arm and
 seed), summary.csv (one row per point; an interval [lo, hi] as two columns _lo and _hi),
 fuel_saving.png (median and interquartile band over seeds, and the ramp recovery pooled with its
 bootstrap interval) and table.md (beside the paper's reported values).
@@ -21,7 +22,7 @@ from typing import Any, NamedTuple
 
 from rampguide.config import Config, ConfigError
 from sim.compare import MIN_AVOIDABLE_SHARE, fmt_pct, run_pairs, saving, summarise
-from sim.freeflow import FREE_FIELDS, free_flow
+from sim.freeflow import free_flow
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,26 +191,26 @@ def point_key(series: Series, axis_key: str, value: float) -> str:
 
 Arm = dict[str, Any]
 Done = dict[tuple[str, int], tuple[Arm, Arm]]   # (point, seed) -> (baseline, guided)
-Free = dict[tuple[str, int], Arm]               # (point, seed) -> that seed's free flow
 
 
-def _load_done(path: Path) -> tuple[Done, Free]:
-    """The finished pairs of a store and their free flows. A line cut short by an interrupted
-    run, or one written without the free flow, is left out: that pair is simply run again."""
+def _load_done(path: Path) -> Done:
+    """The finished pairs of a store. A line cut short by an interrupted run, or one written
+    without the free flow (by a measurement older than the arms' present fields), is left out:
+    that pair is simply run again."""
     done: Done = {}
-    free: Free = {}
     if not path.exists():
-        return done, free
+        return done
     with open(path) as fh:
         for line in fh:
             try:
                 row = json.loads(line)
                 key = (row["point"], int(row["seed"]))
-                pair, f = (row["baseline"], row["guided"]), row["free"]
+                pair = (row["baseline"], row["guided"])
             except (ValueError, KeyError, TypeError):
                 continue
-            done[key], free[key] = pair, f
-    return done, free
+            if "free" in row:
+                done[key] = pair
+    return done
 
 
 class SweepResult(NamedTuple):
@@ -223,7 +224,7 @@ def run_sweep(cfg: Config, sweep: Sweep, seeds: int, out_dir: Path, workers: int
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "config.toml").write_text(cfg.to_toml())
     store = out_dir / "runs.jsonl"
-    done, free = _load_done(store)
+    done = _load_done(store)
     values = tuple(values) if values is not None else sweep.values
     base_cfg = cfg.with_overrides(sweep.fixed) if sweep.fixed else cfg
     tasks = []
@@ -253,7 +254,6 @@ def run_sweep(cfg: Config, sweep: Sweep, seeds: int, out_dir: Path, workers: int
                                  "free": f}) + "\n")
             fh.flush()
             done[(key, seed)] = (b, g)
-            free[(key, seed)] = f
 
         run_pairs(tasks, workers, on_done, progress=progress, label=f"sweep {sweep.name}")
 
@@ -262,13 +262,9 @@ def run_sweep(cfg: Config, sweep: Sweep, seeds: int, out_dir: Path, workers: int
         for value in values:
             key = point_key(series, sweep.axis_key, value)
             seed_range = range(first_seed, first_seed + seeds)
-            # A stored free flow may be older than today's measurement of it: summarise with the
-            # current one (from the cache; the arms themselves are kept).
-            for s in seed_range:
-                if any(k not in free[(key, s)] for k in FREE_FIELDS):
-                    free[(key, s)] = free_flow(configs[key], s)
+            # The free flow as measured today (from its cache): a stored one may be older.
             summary = summarise([done[(key, s)] for s in seed_range],
-                                [free[(key, s)] for s in seed_range])
+                                [free_flow(configs[key], s) for s in seed_range])
             rows.append({"series": series.label, "value": value, **summary})
     kept = kept_rows(sweep, done, range(first_seed, first_seed + seeds), values)
     _write_outputs(sweep, rows, kept, done, out_dir, seeds, first_seed, values)

@@ -396,22 +396,19 @@ def advise(snapshot: Sequence[VehicleState], geo: Geometry, p: GuidanceParams,
     # beyond the end of R3.
     near_lo = -(geo.r1_length_m + geo.r2_length_m) - p.leader_range_m
     near_hi = geo.r3_length_m + p.leader_range_m
-    outer = sorted((x for x in placed if x.v.part is Part.MAINLINE and x.v.lane == 0
-                    and near_lo <= x.station <= near_hi), key=lambda x: -x.station)
+    # Mode plan looks further upstream (_PLAN_REACH_M); the other modes use the near part.
+    reach_lo = near_lo - _PLAN_REACH_M if p.mode == "plan" else near_lo
+    lane0 = sorted((x for x in placed if x.v.part is Part.MAINLINE and x.v.lane == 0
+                    and reach_lo <= x.station <= near_hi), key=lambda x: -x.station)
+    outer = [x for x in lane0 if x.station >= near_lo]
     # Task 2: lane-change eligibility of R3 vehicles.
     eligible = {x.v.vehicle_id for x in seg[Part.R3] if _eligible(x, outer, p)}
+    segments = {part.value: tuple(x.v.vehicle_id for x in seg[part]) for part in RAMP_PARTS}
+    eligible_r3 = tuple(x.v.vehicle_id for x in seg[Part.R3] if x.v.vehicle_id in eligible)
     if p.mode == "plan":
-        lane0 = sorted((x for x in placed if x.v.part is Part.MAINLINE and x.v.lane == 0
-                        and near_lo - _PLAN_REACH_M <= x.station <= near_hi),
-                       key=lambda x: -x.station)
         advice, chosen, target_id = _advise_plan(seg, lane0, geo, p, memory)
-        return Guidance(
-            advice=tuple(advice), target_id=target_id,
-            segments={part.value: tuple(x.v.vehicle_id for x in seg[part])
-                      for part in RAMP_PARTS},
-            eligible_r3=tuple(x.v.vehicle_id for x in seg[Part.R3]
-                              if x.v.vehicle_id in eligible),
-            memory=chosen)
+        return Guidance(advice=tuple(advice), target_id=target_id, segments=segments,
+                        eligible_r3=eligible_r3, memory=chosen)
     window = min(p.mapping_window_m, geo.r2_length_m)
     in_window = [x for x in seg[Part.R2] if x.station >= -window]
     ineligible_r3 = [x for x in seg[Part.R3] if x.v.vehicle_id not in eligible]
@@ -476,8 +473,8 @@ def advise(snapshot: Sequence[VehicleState], geo: Geometry, p: GuidanceParams,
     return Guidance(
         advice=tuple(advice),
         target_id=None if target is None else target.v.vehicle_id,
-        segments={part.value: tuple(x.v.vehicle_id for x in seg[part]) for part in RAMP_PARTS},
-        eligible_r3=tuple(x.v.vehicle_id for x in seg[Part.R3] if x.v.vehicle_id in eligible),
+        segments=segments,
+        eligible_r3=eligible_r3,
         memory=chosen,
     )
 
@@ -485,6 +482,8 @@ def advise(snapshot: Sequence[VehicleState], geo: Geometry, p: GuidanceParams,
 # Mode plan looks this much further upstream on the mainline than the other modes: a vehicle at
 # the ramp's entry merges some 20 s later, when today's upstream traffic has come by.
 _PLAN_REACH_M = 700.0
+_PLAN_SLOTS_PER_GAP = 6  # at most this many ramp vehicles planned into one gap
+_UPSTREAM_EDGE = "(upstream edge)"  # the vehicle standing for traffic not yet seen
 
 
 def _advise_plan(seg: Mapping[Part, Sequence[_Placed]], lane0: Sequence[_Placed], geo: Geometry,
@@ -514,7 +513,7 @@ def _advise_plan(seg: Mapping[Part, Sequence[_Placed]], lane0: Sequence[_Placed]
         movers.append(planning.Mover(_UPSTREAM_EDGE, edge, lane_speed, 0.1, 0.0, 0.0))
     slots = planning.slots_of(movers, max(1, min(len(ramp), _PLAN_SLOTS_PER_GAP)),
                               open_behind=False)
-    egos, costs, natural_t = [], [], []
+    egos, costs = [], []
     for x in ramp:
         lim = limits.at(x.station)
         factor = min(1.1, max(1.0, x.v.speed_mps / lim)) if lim > 0 else 1.0
@@ -538,7 +537,6 @@ def _advise_plan(seg: Mapping[Part, Sequence[_Placed]], lane0: Sequence[_Placed]
             row.append(pl)
         egos.append(ego)
         costs.append(row)
-        natural_t.append(t_nat)
     # Vehicles with no slot at all (the merge lane ends before any) stop; the rest are assigned.
     plannable = [i for i, row in enumerate(costs) if any(c is not None for c in row)]
     picks = planning.assign([egos[i] for i in plannable], slots, [costs[i] for i in plannable])
@@ -554,15 +552,15 @@ def _advise_plan(seg: Mapping[Part, Sequence[_Placed]], lane0: Sequence[_Placed]
         if target_id is None:
             target_id = ego.vehicle_id
         if pl is None:
-            stop = planning.stop_plan(ego, geo.r3_length_m, pp)
-            speed = _comfortable(planning.stop_speed(ego, stop.merge_m, p.cycle_s,
+            stop_m = geo.r3_length_m - planning.STOP_SHORT_OF_END_M
+            speed = _comfortable(planning.stop_speed(ego, stop_m, p.cycle_s,
                                                      pp.b_comf_mps2, pp.driver_accel_mps2),
                                  ego.speed_mps, p.cycle_s, pp)
             chosen[ego.vehicle_id] = None
             advice.append(Advice(ego.vehicle_id, (speed - ego.speed_mps) / p.cycle_s, speed,
                                  None, None, x.station, State.STOP,
                                  "no gap reachable before R3 ends: stop comfortably at "
-                                 f"{stop.merge_m:.0f} m"))
+                                 f"{stop_m:.0f} m"))
             continue
         chosen[ego.vehicle_id] = pl.slot_key
         speed = planning.plan_speed(pl, ego.speed_mps, p.cycle_s, pp.driver_accel_mps2)
@@ -581,15 +579,11 @@ def _advise_plan(seg: Mapping[Part, Sequence[_Placed]], lane0: Sequence[_Placed]
     return advice, chosen, target_id
 
 
-_PLAN_SLOTS_PER_GAP = 6
-
-
 def _comfortable(speed: float, v0: float, cycle_s: float, pp: PlanParams) -> float:
     """An advised speed within one cycle of comfortable braking and of the drivers'
     acceleration from the present speed (never a harder brake than comfortable)."""
     return max(min(speed, v0 + pp.driver_accel_mps2 * cycle_s),
                v0 - pp.b_comf_mps2 * cycle_s, 0.0)
-_UPSTREAM_EDGE = "(upstream edge)"
 
 
 def _slot_in_reach(slot: planning.Slot, merge_m: float, t_nat_s: float,

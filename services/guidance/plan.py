@@ -5,9 +5,9 @@ Each cycle:
  1. every outer-lane mainline vehicle is predicted at constant speed, with a position
     uncertainty that grows with the prediction time (its estimate's standard deviations and an
     acceleration spread, `accel_sd_mps2`);
- 2. the gaps between consecutive outer-lane vehicles (and the open road ahead of the first and
-    behind the last) are cut into slots, one per ramp vehicle the gap fits at the driver's
-    comfortable spacing, front to back;
+ 2. the gaps between consecutive outer-lane vehicles (and the open road ahead of the first)
+    are cut into slots, one per ramp vehicle, front to back; whether a slot fits a vehicle at
+    the drivers' spacing is decided per vehicle;
  3. each ramp vehicle in the planning window gets, for each slot and merge point in R3, the
     earliest time it can be there (its natural acceleration under the segments' speed limits)
     and the time it should be there to sit in the slot; a slot counts only where the driver's own
@@ -35,6 +35,8 @@ INF = math.inf
 # reach: drivers do not crawl up a ramp for a gap half a minute away, and predictions that far
 # ahead are not worth it.
 MIN_PLAN_SPEED_MPS = 5.0
+# With no slot left before R3 ends, a vehicle is advised to stop this short of its end.
+STOP_SHORT_OF_END_M = 2.0
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -140,7 +142,7 @@ class Ego:
 class Plan:
     """A planned trajectory: from (station, speed) now to (merge_m, speed_end) after t_end_s,
     a cubic in time (linear acceleration a0 + jerk * t) for t_end_s - arc_s, then the drivers'
-    acceleration for arc_s; or a stop at stop_m."""
+    acceleration for arc_s."""
 
     slot_key: str | None
     front_id: str | None
@@ -153,7 +155,6 @@ class Plan:
     jerk_mps3: float
     delay_s: float
     arc_s: float = 0.0      # the last arc_s seconds at the drivers' acceleration
-    stop_m: float | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -282,18 +283,26 @@ def slots_of(lane: Sequence[Mover], max_per_gap: int, open_behind: bool = True) 
     return out
 
 
-def _window_times(slot: Slot, x_m: float, v_end: float, ego_len: float, p: PlanParams,
-                  comfort: bool) -> tuple[float, float]:
+def _windows(slot: Slot, x_m: float, v_end: float, ego_len: float,
+             p: PlanParams) -> tuple[tuple[float, float], tuple[float, float]]:
     """The times at which the ego, at station x_m and speed v_end, sits inside the slot: with
-    the comfortable spacing (comfort) or only the drivers' accepted gaps. (-inf, inf) bounds
-    where the slot has no vehicle on that side; an empty interval if it never fits."""
+    the comfortable spacing, and with only the drivers' accepted gaps."""
     lead_acc, lag_acc = accepted_gaps_m(v_end, slot.front, slot.back, p)
+    lead_comf = max(lead_acc, p.driver_min_gap_m + p.comfort_gap_s * v_end)
+    lag_comf = max(lag_acc, p.driver_min_gap_m + p.comfort_gap_s * (
+        slot.back.speed_mps if slot.back else v_end))
+    return (_window_times(slot, x_m, v_end, ego_len, p, lead_comf, lag_comf),
+            _window_times(slot, x_m, v_end, ego_len, p, lead_acc, lag_acc))
+
+
+def _window_times(slot: Slot, x_m: float, v_end: float, ego_len: float, p: PlanParams,
+                  lead: float, lag: float) -> tuple[float, float]:
+    """The times at which the ego, at station x_m and speed v_end, has net gaps of at least
+    lead ahead (behind the ramp vehicles planned ahead of it in the gap) and lag behind.
+    (-inf, inf) bounds where the slot has no vehicle on that side; an empty interval if it
+    never fits."""
     pitch = ego_len + p.driver_min_gap_m + p.comfort_gap_s * v_end  # room per ramp vehicle
-    lead = max(lead_acc, p.driver_min_gap_m + p.comfort_gap_s * v_end) if comfort else lead_acc
     lead += slot.rank * pitch
-    lag = (max(lag_acc, p.driver_min_gap_m + p.comfort_gap_s * (slot.back.speed_mps if slot.back
-                                                                 else v_end))
-           if comfort else lag_acc)
     t_lo, t_hi = -INF, INF
     # front: x_m <= front.station + v_f t - L_f - lead  (with sigma margin at the solution)
     if slot.front is not None:
@@ -350,8 +359,7 @@ def plan_for(ego: Ego, slot: Slot, limits: Limits, r3_length_m: float, p: PlanPa
                  slot.back.speed_mps if slot.back is not None else limits.r3_mps)
         v_end = min(v_gap, v_nat, limits.r3_mps * speed_factor)
         v_end = max(v_end, 0.0)
-        c_lo, c_hi = _window_times(slot, x_m, v_end, ego.length_m, p, comfort=True)
-        a_lo, a_hi = _window_times(slot, x_m, v_end, ego.length_m, p, comfort=False)
+        (c_lo, c_hi), (a_lo, a_hi) = _windows(slot, x_m, v_end, ego.length_m, p)
         if a_lo > a_hi or a_hi < t_min:
             continue  # the driver would not take it, or it is gone before the ego gets there
         if c_lo <= c_hi and c_hi >= t_min:
@@ -369,11 +377,11 @@ def plan_for(ego: Ego, slot: Slot, limits: Limits, r3_length_m: float, p: PlanPa
         a0, j, arc_s, cost = bounded_profile(x_m - ego.station_m, ego.speed_mps, v_end, t_end,
                                              p.driver_accel_mps2)
         a_end = a0 + j * (t_end - arc_s)
-        # Beyond comfortable braking or the drivers' acceleration a plan is kept at a penalty
-        # (the vehicle is re-planned each cycle).
         if cubic_min_speed(ego.speed_mps, a0, j, t_end - arc_s) < min(
                 MIN_PLAN_SPEED_MPS, ego.speed_mps) - 1e-6:
             continue  # a crawl is no plan: the slot is out of reach
+        # Beyond comfortable braking or the drivers' acceleration a plan is kept at a penalty
+        # (the vehicle is re-planned each cycle).
         penalty = 0.0
         worst_brake = -min(a0, a_end)
         if worst_brake > p.b_comf_mps2:
@@ -400,12 +408,6 @@ def plan_speed(pl: Plan, v0: float, cycle_s: float, a_max: float) -> float:
     if cycle_s <= pl.t_end_s:
         return cubic_speed(v0, pl.a0_mps2, pl.jerk_mps3, t_cubic) + a_max * (cycle_s - t_cubic)
     return pl.speed_end_mps
-
-
-def stop_plan(ego: Ego, r3_length_m: float, p: PlanParams) -> Plan:
-    """No slot reachable: stop comfortably short of the end of R3."""
-    stop_m = r3_length_m - 2.0
-    return Plan(None, None, None, INF, 0.0, stop_m, 0.0, 0.0, 0.0, 0.0, stop_m=stop_m)
 
 
 def stop_speed(ego: Ego, stop_m: float, cycle_s: float, b_comf: float,
