@@ -164,11 +164,32 @@ def test_gap_mode_brakes_gently_into_a_gap_that_fits_where_paper_brakes_hard():
     assert -params().idm.b_comf_mps2 <= gap.accel_mps2 < 0.0
 
 
-def test_gap_mode_on_an_empty_mainline_accelerates_like_a_free_driver():
+def test_gap_mode_on_an_empty_mainline_leaves_the_driver_its_own_acceleration():
     p = params("gap")
     adv = advise([r2("a", -60.0, 15.0)], GEO, p).advice[0]
-    assert adv.leader_id is None
-    assert adv.accel_mps2 == pytest.approx(p.idm.a_max_mps2 * (1 - (15.0 / V_MAX) ** 4))
+    assert adv.leader_id is None and adv.state is State.FREE
+    # The drivers' acceleration (guidance.plan.driver.accel_mps2), not IDM's a_m.
+    assert adv.accel_mps2 == pytest.approx(p.plan.driver_accel_mps2)
+    assert adv.accel_mps2 > p.idm.a_max_mps2
+
+
+def test_gap_mode_does_not_hold_back_a_driver_whose_own_way_merges_with_room():
+    # Mainline car 90 m behind at 26 m/s: the ramp car, accelerating on its own, reaches
+    # 30 m into R3 some 40 m ahead of it, more than the comfortable spacing (0.8 s).
+    p = params("gap")
+    veh = [r2("a", -60.0, 16.6), main("m", -150.0, 26.0)]
+    adv = advise(veh, GEO, p).advice[0]
+    assert adv.state is State.FREE
+    assert adv.speed_mps == pytest.approx(16.6 + p.plan.driver_accel_mps2)
+
+
+def test_gap_mode_corrects_a_driver_whose_own_way_meets_a_mainline_car():
+    # The same ramp car with the mainline car 45 m behind: on its own it would reach the merge
+    # point beside it, so a gap is chosen and tracked instead.
+    p = params("gap")
+    veh = [r2("a", -60.0, 16.6), main("m", -105.0, 26.0), main("m0", -300.0, 26.0)]
+    adv = advise(veh, GEO, p).advice[0]
+    assert adv.state is State.SLOT
 
 
 def test_gap_mode_never_chooses_a_gap_too_short():
@@ -275,10 +296,12 @@ def test_any_valid_snapshot_gives_bounded_advice_for_equipped_ramp_vehicles(snap
         # Mode plan plans from the ramp's entry and lets drivers accelerate as they do.
         parts = (Part.R1, Part.R2, Part.R3) if mode == "plan" else (Part.R2, Part.R3)
         assert v.part in parts
-        # Mode plan brings a vehicle above v_max down at a comfortable rate, not at once.
-        v_top = max(p.idm.v_max_mps, v.speed_mps) if mode == "plan" else p.idm.v_max_mps
+        # Modes plan and gap bring a vehicle above v_max down at a comfortable rate, not at
+        # once, and leave a driver with room to merge its own acceleration.
+        own = mode in ("plan", "gap")
+        v_top = max(p.idm.v_max_mps, v.speed_mps) if own else p.idm.v_max_mps
         assert 0.0 <= a.speed_mps <= v_top + 1e-9
-        a_max = p.plan.driver_accel_mps2 if mode == "plan" else p.idm.a_max_mps2
+        a_max = max(p.plan.driver_accel_mps2, p.idm.a_max_mps2) if own else p.idm.a_max_mps2
         assert math.isfinite(a.accel_mps2) and -9.0 - 1e-9 <= a.accel_mps2 <= a_max + 1e-9
         if mode == "plan":  # never harder braking than comfortable
             assert a.accel_mps2 >= -p.plan.b_comf_mps2 - 1e-9

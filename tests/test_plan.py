@@ -183,7 +183,7 @@ def test_guided_arm_finishes_every_vehicle(step_s):
 def test_guided_arm_finishes_where_mode_gap_strands_vehicles():
     """The default window at ramp 400 veh/h and 0.1 s steps, seed 2: the mainline ends up in a
     queue's even discharge (23.5 m/s, 1.85 s apart) that a car standing at the end of R3 can
-    never enter; mode gap leaves 11 vehicles of the set on the road there, mode plan none."""
+    never enter; mode gap leaves 10 vehicles of the set on the road there, mode plan none."""
     from sim.runner import run_arm
 
     cfg = CFG.with_overrides({"sim.ramp_vph": 400.0, "sim.step_s": 0.1})

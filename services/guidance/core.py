@@ -453,6 +453,18 @@ def advise(snapshot: Sequence[VehicleState], geo: Geometry, p: GuidanceParams,
                                                 f"{where}: no gap long enough: follow nearest"))
                 chosen[g.v.vehicle_id] = None
                 continue
+            fit = _natural_fit(g, lane, geo, p)
+            if fit is not None:
+                # Its driver's own way already takes a comfortable gap: no correction (the
+                # slot's profile at a_m would hold it back for nothing).
+                speed, x_fit = fit
+                chosen[g.v.vehicle_id] = None
+                claimed.append(_Placed(g.v, x_v))
+                advice.append(Advice(g.v.vehicle_id, (speed - g.v.speed_mps) / p.cycle_s,
+                                     speed, None, None, x_v, State.FREE,
+                                     f"{where}: on its own it merges into a comfortable gap "
+                                     f"at {x_fit:.0f} m into R3: no correction"))
+                continue
             best = min(slots, key=_slot_cost)
             kept = [sl for sl in slots if _id(sl.front) == prev]
             if kept and _slot_cost(kept[0]) < _slot_cost(best) + 15.0:
@@ -486,6 +498,66 @@ _PLAN_SLOTS_PER_GAP = 6  # at most this many ramp vehicles planned into one gap
 _UPSTREAM_EDGE = "(upstream edge)"  # the vehicle standing for traffic not yet seen
 
 
+def _limits(geo: Geometry) -> planning.Limits:
+    """The speed limits by station (a part whose limit is not known takes the mainline's)."""
+    v_main = geo.mainline_speed_limit_mps
+    return planning.Limits(
+        -geo.r2_length_m,
+        geo.r1_speed_limit_mps if math.isfinite(geo.r1_speed_limit_mps) else v_main,
+        geo.r2_speed_limit_mps if math.isfinite(geo.r2_speed_limit_mps) else v_main,
+        v_main)
+
+
+def _speed_factor(x: _Placed, limits: planning.Limits) -> float:
+    """The driver's speed over the limit where it drives now (1.0 to 1.1): its own desired
+    speed, as SUMO's speed factor."""
+    lim = limits.at(x.station)
+    return min(1.1, max(1.0, x.v.speed_mps / lim)) if lim > 0 else 1.0
+
+
+def _natural_fit(g: _Placed, lane: Sequence[_Placed], geo: Geometry, p: GuidanceParams,
+                 ) -> tuple[float, float] | None:
+    """Mode gap: where the ego, left to its driver (the drivers' acceleration under the
+    segments' limits, plan.natural_arrival), reaches a merge point of mode plan's with the
+    comfortable spacing ahead and behind it to the outer lane's vehicles (and the ramp
+    vehicles placed ahead of it), each predicted at constant speed: (the speed one cycle on of
+    the driver's own acceleration, up to the limit ahead and down to it no faster than b_n,
+    that merge point's station). None where it would not, or
+    without mode plan's parameters."""
+    pp = p.plan
+    if pp is None:
+        return None
+    limits = _limits(geo)
+    factor = _speed_factor(g, limits)
+    for k in range(pp.merge_points):
+        x_m = pp.merge_station_m + k * pp.merge_step_m
+        if x_m > geo.r3_length_m - pp.end_margin_m:
+            break
+        t, v_end = planning.natural_arrival(g.station, g.v.speed_mps, x_m, limits,
+                                            pp.driver_accel_mps2, factor)
+        front = back = None
+        for m in lane:
+            at = m.station + m.v.speed_mps * t
+            if at > x_m:
+                if front is None or at < front.station_m:
+                    front = planning.Mover(m.v.vehicle_id, at, m.v.speed_mps, m.v.length_m,
+                                           0.0, 0.0)
+            elif back is None or at > back.station_m:
+                back = planning.Mover(m.v.vehicle_id, at, m.v.speed_mps, m.v.length_m,
+                                      0.0, 0.0)
+        lead, lag = planning.accepted_gaps_m(v_end, front, back, pp)
+        lead = max(lead, pp.driver_min_gap_m + pp.comfort_gap_s * v_end)
+        if back is not None:
+            lag = max(lag, pp.driver_min_gap_m + pp.comfort_gap_s * back.speed_mps)
+        if ((front is None or front.station_m - front.length_m - x_m >= lead)
+                and (back is None or x_m - g.v.length_m - back.station_m >= lag)):
+            v = g.v.speed_mps
+            ahead = limits.at(g.station + v * p.cycle_s) * factor
+            speed = min(v + pp.driver_accel_mps2 * p.cycle_s, ahead)
+            return max(speed, v - pp.b_comf_mps2 * p.cycle_s, 0.0), x_m
+    return None
+
+
 def _advise_plan(seg: Mapping[Part, Sequence[_Placed]], lane0: Sequence[_Placed], geo: Geometry,
                  p: GuidanceParams, memory: Mapping[str, str | None],
                  ) -> tuple[list[Advice], dict[str, str | None], str | None]:
@@ -495,11 +567,7 @@ def _advise_plan(seg: Mapping[Part, Sequence[_Placed]], lane0: Sequence[_Placed]
     if pp is None:
         raise GuidanceInputError("mode plan needs its parameters (guidance.plan.*)")
     v_main = geo.mainline_speed_limit_mps
-    limits = planning.Limits(
-        -geo.r2_length_m,
-        geo.r1_speed_limit_mps if math.isfinite(geo.r1_speed_limit_mps) else v_main,
-        geo.r2_speed_limit_mps if math.isfinite(geo.r2_speed_limit_mps) else v_main,
-        v_main)
+    limits = _limits(geo)
     window = min(pp.window_m, geo.r1_length_m + geo.r2_length_m)
     ramp = sorted((x for part in RAMP_PARTS for x in seg[part]
                    if x.station >= -window), key=lambda x: -x.station)
@@ -515,8 +583,7 @@ def _advise_plan(seg: Mapping[Part, Sequence[_Placed]], lane0: Sequence[_Placed]
                               open_behind=False)
     egos, costs = [], []
     for x in ramp:
-        lim = limits.at(x.station)
-        factor = min(1.1, max(1.0, x.v.speed_mps / lim)) if lim > 0 else 1.0
+        factor = _speed_factor(x, limits)
         ego = planning.Ego(x.v.vehicle_id, x.station, x.v.speed_mps, x.v.length_m,
                            x.v.equipped, x.v.part is Part.R3)
         natural: dict[float, tuple[float, float]] = {}
