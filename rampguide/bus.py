@@ -34,6 +34,17 @@ peers. The embedded default is therefore:
 * if the host of the rendezvous exits, the others stay connected to each other through the mesh,
   keep retrying the rendezvous in the background, and the next process that starts takes it over.
 
+Deployments
+-----------
+Several deployments may share one host and one rendezvous (two `rampguide demo` runs, a test
+loop beside a site's live system, two deploy files). Each process belongs to one deployment,
+named by `--deployment` (default: the environment's RAMPGUIDE_DEPLOYMENT, which the supervisor
+sets from the deploy file; none: the unnamed deployment). Its session puts every key it
+publishes, subscribes to or declares under the Zenoh namespace `deployment/<name>` (unnamed:
+no namespace), so deployments never hear each other, whatever their sites and instance names,
+and each one's services and recordings see the registry's keys unchanged (a recording replays
+into any deployment).
+
 The order in which services start therefore does not matter and there is nothing to configure. A
 client-mode process (`--mode client`) listens on nothing and connects to the rendezvous, so it
 needs some peer to be running already. `--connect`, `--listen` and `--zenoh-config` replace this
@@ -64,11 +75,14 @@ from schemas.messages import Heartbeat, Message, SchemaError
 __all__ = [
     "ANY_LOOPBACK_PORT",
     "DEFAULT_RENDEZVOUS",
+    "DEPLOYMENT_ENV",
     "MODES",
     "Bus",
     "Subscription",
     "add_zenoh_args",
     "loopback_config",
+    "deployment_of",
+    "namespace",
     "open_session",
     "zenoh_config",
 ]
@@ -80,6 +94,8 @@ RENDEZVOUS_PORT = 7450
 DEFAULT_RENDEZVOUS = f"tcp/127.0.0.1:{RENDEZVOUS_PORT}"
 ANY_LOOPBACK_PORT = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
+DEPLOYMENT_ENV = "RAMPGUIDE_DEPLOYMENT"
+_NAMESPACE_ROOT = "deployment"
 ROLES = ("primary", "standby", "")
 
 # A dropped message is reported at most once per key and kind of error in this many seconds; the
@@ -109,7 +125,40 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                    help="endpoint to listen on, e.g. tcp/127.0.0.1:7451 (repeatable)")
     g.add_argument("--zenoh-config", default=None, metavar="FILE",
                    help="Zenoh JSON5 configuration file; --mode/--connect/--listen override it")
+    g.add_argument("--deployment", default=None, metavar="NAME",
+                   help=f"the deployment to join (default: ${DEPLOYMENT_ENV}, which the "
+                        "supervisor sets; unset: the unnamed deployment); deployments on one "
+                        "bus never hear each other")
     return parser
+
+
+def namespace(deployment: str) -> str | None:
+    """The Zenoh namespace of a deployment's keys (None for the unnamed deployment, ""); a
+    ValueError for a name that cannot be a key chunk."""
+    if not deployment:
+        return None
+    why = topics.bad_chunk(deployment)
+    if why:
+        raise ValueError(f"deployment {deployment!r} {why} (it becomes a key chunk)")
+    return f"{_NAMESPACE_ROOT}/{deployment}"
+
+
+def _deployment(v: Mapping[str, Any]) -> str:
+    dep = v.get("deployment")
+    if dep is None:
+        dep = os.environ.get(DEPLOYMENT_ENV, "")
+    return str(dep)
+
+
+def deployment_of(config: zenoh.Config) -> str:
+    """The deployment a configuration joins ("" for the unnamed one)."""
+    try:
+        ns = json.loads(config.get_json("namespace"))
+    except (zenoh.ZError, ValueError):
+        return ""
+    if isinstance(ns, str) and ns.startswith(_NAMESPACE_ROOT + "/"):
+        return ns[len(_NAMESPACE_ROOT) + 1:]
+    return ""
 
 
 def _values(args_or_values: argparse.Namespace | Mapping[str, Any] | None) -> dict[str, Any]:
@@ -148,8 +197,10 @@ def zenoh_config(args_or_values: argparse.Namespace | Mapping[str, Any] | None =
     With a file, the file is the base and only the options given override it. Without one, the
     base is the loopback default of the module docstring; --listen replaces its listen endpoints
     and --connect its connect endpoints (a process that does not host the rendezvous still joins
-    it unless --connect says otherwise)."""
+    it unless --connect says otherwise). Either way the deployment (--deployment, else
+    $RAMPGUIDE_DEPLOYMENT) sets the namespace."""
     v = _values(args_or_values)
+    ns = namespace(_deployment(v))
     mode = v.get("mode")
     if mode is not None and mode not in MODES:
         raise ValueError(f"zenoh configuration: mode {mode!r} is not one of {', '.join(MODES)}")
@@ -167,6 +218,8 @@ def zenoh_config(args_or_values: argparse.Namespace | Mapping[str, Any] | None =
             _insert(cfg, "listen/endpoints", listen, "listen")
         if connect:
             _insert(cfg, "connect/endpoints", connect, "connect")
+        if ns is not None:
+            _insert(cfg, "namespace", ns, "namespace")
         return cfg
 
     mode = mode or "peer"
@@ -179,17 +232,22 @@ def zenoh_config(args_or_values: argparse.Namespace | Mapping[str, Any] | None =
     _insert(cfg, "scouting/multicast/enabled", False, "scouting/multicast/enabled")
     _insert(cfg, "listen/endpoints", listen, "listen")
     _insert(cfg, "connect/endpoints", connect, "connect")
+    if ns is not None:
+        _insert(cfg, "namespace", ns, "namespace")
     return cfg
 
 
 def loopback_config(listen_port: int | None, connect_ports: Iterable[int] = (), *,
-                    mode: str = "peer") -> zenoh.Config:
+                    mode: str = "peer", deployment: str = "") -> zenoh.Config:
     """A configuration that reaches nothing but the given loopback ports: for tests, which must
     neither use the network nor meet the services running on the machine (no multicast scouting,
-    and the rendezvous is not involved)."""
+    and the rendezvous is not involved); in the given deployment (default the unnamed one)."""
     if mode not in MODES:
         raise ValueError(f"zenoh configuration: mode {mode!r} is not one of {', '.join(MODES)}")
+    ns = namespace(deployment)
     cfg = zenoh.Config()
+    if ns is not None:
+        _insert(cfg, "namespace", ns, "namespace")
     _insert(cfg, "mode", mode, "mode")
     _insert(cfg, "scouting/multicast/enabled", False, "scouting/multicast/enabled")
     _insert(cfg, "listen/endpoints",
@@ -211,9 +269,9 @@ def _configured_endpoints(cfg: zenoh.Config, section: str) -> list[str]:
 def open_session(config: zenoh.Config, *, rendezvous: str = DEFAULT_RENDEZVOUS) -> zenoh.Session:
     """Open a Zenoh session; if it cannot listen on the rendezvous endpoint because another
     process hosts it, join that process instead (the election of the module docstring; config
-    is changed to the joining configuration)."""
+    is changed to the joining configuration). Logs which bus and deployment it joined."""
     try:
-        return zenoh.open(config)
+        session = zenoh.open(config)
     except zenoh.ZError as first:
         listen = _configured_endpoints(config, "listen")
         if rendezvous not in listen:
@@ -227,9 +285,24 @@ def open_session(config: zenoh.Config, *, rendezvous: str = DEFAULT_RENDEZVOUS) 
         _log.info("rendezvous %s is hosted by another process (%s): joining it", rendezvous,
                   str(first).split(" at ")[0])
         try:
-            return zenoh.open(config)
+            session = zenoh.open(config)
         except zenoh.ZError as second:
             raise second from first
+    _joined(config)
+    return session
+
+
+def _joined(config: zenoh.Config) -> None:
+    dep = deployment_of(config)
+    try:
+        mode = json.loads(config.get_json("mode")) or "peer"
+    except (zenoh.ZError, ValueError):
+        mode = "peer"
+    _log.info("joined the bus as %s: listening on %s, connecting to %s; deployment %s", mode,
+              ", ".join(_configured_endpoints(config, "listen")) or "nothing",
+              ", ".join(_configured_endpoints(config, "connect")) or "nothing",
+              repr(dep) if dep else "unnamed (no namespace)")
+
 
 
 # ---------------------------------------------------------------------------------------------

@@ -204,7 +204,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from rampguide.supervisor import main_run
 
-    return main_run(args.file, args.log_dir, check_modules=True)
+    return main_run(args.file, args.log_dir, check_modules=True, deployment=args.deployment)
 
 
 def cmd_swap(args: argparse.Namespace) -> int:
@@ -322,6 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("file", type=Path, nargs="?", default=config.ROOT / "deploy" /
                      "dataflow.toml")
     run.add_argument("--log-dir", type=Path, default=None)
+    run.add_argument("--deployment", default=None, metavar="NAME",
+                     help="run it as this deployment (default: the file's `deployment`, else "
+                          "its name); deployments on one bus never hear each other")
     run.set_defaults(func=cmd_run)
 
     from rampguide import bus as busmod

@@ -14,6 +14,9 @@ Format
 ::
 
     site = "paper-single-lane"   # the site every process serves (a key chunk)
+    deployment = "closed-loop"   # the deployment its processes join (a key chunk; default:
+                                 # the file's name without .toml); `rampguide run --deployment`
+                                 # overrides it
     workdir = ".."               # children's working directory, relative to this file
                                  # (default: the folder of this file)
     external_inputs = []         # topics fed from outside the dataflow (e.g. "cam.frame" from
@@ -55,10 +58,12 @@ in simulation has no cameras), whereas a named input without a producer is an er
 nobody consumes is a warning: it may be there for a tool outside the dataflow.
 
 The command of a process is run + defaults.args + args + the zenoh options. In run and args,
-`{python}` is the interpreter running the supervisor, `{site}` the site and `{name}` the process
-name; other braces are left alone (`python -c` code uses them). Each child also gets
-RAMPGUIDE_SITE, RAMPGUIDE_PROCESS and, unless the file sets it, PYTHONUNBUFFERED=1 (so its log
-file is current when it crashes) in its environment.
+`{python}` is the interpreter running the supervisor, `{site}` the site, `{deployment}` the
+deployment and `{name}` the process name; other braces are left alone (`python -c` code uses
+them). Each child also gets RAMPGUIDE_SITE, RAMPGUIDE_DEPLOYMENT (rampguide/bus.py: the bus
+namespace it joins), RAMPGUIDE_PROCESS and, unless the file sets it, PYTHONUNBUFFERED=1 (so its
+log file is current when it crashes) in its environment. Two deployments on one host never hear
+each other; the same deployment is not started twice (rampguide/supervisor.py).
 
 Errors name the file, the process and the key. `load` rejects what can be seen in one key alone
 (bad TOML, unknown keys, wrong types and values) and reports every such problem at once;
@@ -79,7 +84,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Literal
 
-from rampguide.bus import MODES
+from rampguide.bus import DEPLOYMENT_ENV, MODES, namespace
 from rampguide.config import ConfigError
 from schemas import messages, topics
 
@@ -96,17 +101,19 @@ __all__ = [
     "ZenohOptions",
     "check",
     "check_modules",
+    "default_deployment",
     "load",
     "loads",
     "validate",
 ]
 
 RESTART_POLICIES = ("always", "on-failure", "never")
-PLACEHOLDERS = ("{python}", "{site}", "{name}")
+PLACEHOLDERS = ("{python}", "{site}", "{deployment}", "{name}")
 NAME_RE = re.compile(r"[a-z][a-z0-9_-]{0,63}")
 NAME_RULE = "a lowercase letter, then up to 63 lowercase letters, digits, '_' or '-'"
 
-_TOP_KEYS = ("site", "workdir", "external_inputs", "supervisor", "defaults", "process")
+_TOP_KEYS = ("site", "deployment", "workdir", "external_inputs", "supervisor", "defaults",
+             "process")
 _SUPERVISOR_KEYS = ("grace_s", "backoff_initial_s", "backoff_max_s", "stable_after_s")
 _DEFAULT_KEYS = ("restart", "args", "outputs", "env", "zenoh")
 _PROCESS_KEYS = ("name", "run", "args", "inputs", "outputs", "restart", "env", "zenoh")
@@ -216,17 +223,21 @@ class Process:
     env: Mapping[str, str] = dataclasses.field(default_factory=dict)
     zenoh: ZenohOptions = ZenohOptions()
 
-    def command(self, site: str, python: str = sys.executable) -> list[str]:
-        values = {"{python}": python, "{site}": site, "{name}": self.name}
+    def command(self, site: str, python: str = sys.executable, deployment: str = ""
+                ) -> list[str]:
+        values = {"{python}": python, "{site}": site, "{deployment}": deployment,
+                  "{name}": self.name}
         pattern = re.compile("|".join(re.escape(p) for p in PLACEHOLDERS))
         return [pattern.sub(lambda hit: values[hit.group(0)], part)
                 for part in (*self.run, *self.args)] + self.zenoh.args()
 
-    def environment(self, site: str, base: Mapping[str, str] | None = None) -> dict[str, str]:
+    def environment(self, site: str, base: Mapping[str, str] | None = None,
+                    deployment: str = "") -> dict[str, str]:
         env = dict(os.environ if base is None else base)
         env["PYTHONUNBUFFERED"] = "1"
         env.update(self.env)
         env["RAMPGUIDE_SITE"] = site
+        env[DEPLOYMENT_ENV] = deployment
         env["RAMPGUIDE_PROCESS"] = self.name
         return env
 
@@ -235,11 +246,25 @@ class Process:
 class Dataflow:
     site: str
     processes: tuple[Process, ...]
+    deployment: str = "dataflow"
     workdir: Path = Path(".")
     external_inputs: tuple[str, ...] = ()
     supervisor: SupervisorOptions = SupervisorOptions()
     file: str = "<dataflow>"
     text: str = ""
+
+    def with_deployment(self, deployment: str) -> Dataflow:
+        """The same dataflow in another deployment (a ValueError if it cannot be one)."""
+        namespace(deployment or "-")
+        if not deployment:
+            raise ValueError("deployment must not be empty")
+        return dataclasses.replace(self, deployment=deployment)
+
+    def command(self, p: Process) -> list[str]:
+        return p.command(self.site, deployment=self.deployment)
+
+    def environment(self, p: Process) -> dict[str, str]:
+        return p.environment(self.site, deployment=self.deployment)
 
     def process(self, name: str) -> Process:
         for p in self.processes:
@@ -251,6 +276,13 @@ class Dataflow:
 
 # ---------------------------------------------------------------------------------------------
 # Loading
+
+
+def default_deployment(file: str) -> str:
+    """A deploy file's deployment when it names none: its name without the extension, made a
+    key chunk ("dataflow" for text without a file)."""
+    stem = re.sub(r"[^A-Za-z0-9_.-]+", "-", Path(file).stem).strip("-.")
+    return stem or "dataflow"
 
 
 def load(path: Path | str) -> Dataflow:
@@ -418,6 +450,16 @@ class _Reader:
                     topics.site_wildcard(site)
                 except ValueError as err:
                     self.error(None, "site", f"{err} (it becomes a key chunk)")
+        deployment = default_deployment(self.file)
+        if "deployment" in top:
+            d_name = self.string(top["deployment"], None, "deployment")
+            if d_name is not None:
+                why = "must not be empty" if not d_name else topics.bad_chunk(d_name)
+                if why:
+                    self.error(None, "deployment", f"= {d_name!r} {why} (it becomes a key "
+                               "chunk)")
+                else:
+                    deployment = d_name
         workdir = self.base_dir.resolve()
         if "workdir" in top:
             w = self.string(top["workdir"], None, "workdir")
@@ -455,7 +497,8 @@ class _Reader:
                 processes.append(p)
         if site is None or self.problems:
             return None
-        return Dataflow(site=site, processes=tuple(processes), workdir=workdir,
+        return Dataflow(site=site, processes=tuple(processes), deployment=deployment,
+                        workdir=workdir,
                         external_inputs=external, supervisor=options, file=self.file, text=text)
 
     def process(self, index: int, table: dict[str, Any], d_restart: str,
@@ -661,8 +704,8 @@ def check_modules(flow: Dataflow, *, timeout_s: float = 60.0) -> list[Problem]:
     child interpreter, because the supervisor's own sys.path is not the child's."""
     problems = []
     for p in flow.processes:
-        cmd = p.command(flow.site)
-        program = shutil.which(cmd[0], path=p.environment(flow.site).get("PATH"))
+        cmd = flow.command(p)
+        program = shutil.which(cmd[0], path=flow.environment(p).get("PATH"))
         if program is None:
             problems.append(Problem("error", flow.file, p.name, "run",
                                     f"program '{cmd[0]}' not found"))
@@ -673,7 +716,7 @@ def check_modules(flow: Dataflow, *, timeout_s: float = 60.0) -> list[Problem]:
         module = run[run.index("-m", 1) + 1]
         try:
             res = subprocess.run([program, "-c", _FIND_SPEC, module], cwd=flow.workdir,
-                                 env=p.environment(flow.site), capture_output=True, text=True,
+                                 env=flow.environment(p), capture_output=True, text=True,
                                  timeout=timeout_s, stdin=subprocess.DEVNULL)
         except (OSError, subprocess.TimeoutExpired) as err:
             problems.append(Problem("error", flow.file, p.name, "run",

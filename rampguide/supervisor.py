@@ -23,6 +23,7 @@ logging, in a handler can deadlock the thread it interrupted).
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import datetime
 import logging
@@ -37,8 +38,10 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from rampguide import bus as busmod
 from rampguide import dataflow as dfmod
 from rampguide.dataflow import Dataflow, DataflowError, Process
+from schemas import topics
 
 __all__ = ["ProcessStatus", "Supervisor", "main_run", "main_validate"]
 
@@ -180,7 +183,7 @@ class Supervisor:
 
     def _start(self, c: _Child) -> None:
         p = c.process
-        cmd = p.command(self.flow.site)
+        cmd = self.flow.command(p)
         with self._lock:
             c.starts += 1
             c.exit_code = None
@@ -189,7 +192,7 @@ class Supervisor:
             with open(self._log_path(c), "ab") as out:
                 popen = subprocess.Popen(
                     cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                    cwd=self.flow.workdir, env=p.environment(self.flow.site), process_group=0)
+                    cwd=self.flow.workdir, env=self.flow.environment(p), process_group=0)
         except OSError as err:
             self._note(c, f"could not start {p.name}: {err}")
             log.error("could not start %s: %s", p.name, err)
@@ -357,14 +360,39 @@ def main_validate(path: Path | str, *, check_modules: bool = False) -> int:
     return 0
 
 
+def alive_in(flow: Dataflow, *, attempts: int = 3) -> list[str]:
+    """The instances alive in the flow's deployment on the bus its first process joins
+    ("site service/instance"), from their liveliness tokens: a short-lived session of its own."""
+    ap = argparse.ArgumentParser()
+    busmod.add_zenoh_args(ap)
+    args = ap.parse_args([*flow.processes[0].zenoh.args(), "--deployment", flow.deployment])
+    session = busmod.open_session(busmod.zenoh_config(args))
+    found: set[str] = set()
+    try:
+        for k in range(attempts):  # the mesh forms over gossip: look again a moment later
+            for reply in session.liveliness().get(topics.wildcard("alive"), timeout=0.5):
+                hit = topics.match(str(reply.ok.key_expr)) if reply.ok is not None else None
+                if hit is not None and hit[0].name == "alive":
+                    f = hit[1]
+                    found.add(f"{f['site']} {f['service']}/{f['instance']}")
+            if found or k == attempts - 1:
+                break
+            time.sleep(0.3)
+    finally:
+        session.close()
+    return sorted(found)
+
+
 def main_run(path: Path | str, log_dir: Path | str | None = None, *,
              check_modules: bool = False, grace_s: float | None = None,
              backoff_initial_s: float | None = None, backoff_max_s: float | None = None,
-             stable_after_s: float | None = None) -> int:
+             stable_after_s: float | None = None, deployment: str | None = None) -> int:
     """Validate, then supervise until Ctrl-C/SIGTERM (0) or until every process has ended
-    (0, or 1 if one failed); 2 if the file has errors.
+    (0, or 1 if one failed); 2 if the file has errors, or if its deployment (the file's, or
+    `deployment`) already has live instances on the bus: the same deployment twice would
+    merge.
 
-    log_dir None: out/logs/<file stem>-<YYYYmmdd-HHMMSS> under the dataflow's workdir. A copy
+    log_dir None: out/logs/<deployment>-<YYYYmmdd-HHMMSS> under the dataflow's workdir. A copy
     of the deploy file and the supervisor's own log (_supervisor.log) go there too, so a run's
     logs say what was run."""
     if not logging.getLogger().handlers:
@@ -376,9 +404,23 @@ def main_run(path: Path | str, log_dir: Path | str | None = None, *,
     if any(p.severity == "error" for p in problems):
         return 2
     flow = dfmod.load(path)
+    if deployment is not None:
+        try:
+            flow = flow.with_deployment(deployment)
+        except ValueError as err:
+            log.error("%s: --deployment: %s", path, err)
+            return 2
+    running = alive_in(flow)
+    if running:
+        log.error("%s: deployment '%s' is already running on this bus (alive: %s); stop it, "
+                  "or start this one as another: rampguide run %s --deployment NAME", path,
+                  flow.deployment, ", ".join(running), path)
+        return 2
+    log.info("deployment '%s' of %s: reach it with --deployment %s (or $%s)",
+             flow.deployment, path, flow.deployment, busmod.DEPLOYMENT_ENV)
     if log_dir is None:
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-        log_dir = flow.workdir / "out" / "logs" / f"{Path(path).stem}-{stamp}"
+        log_dir = flow.workdir / "out" / "logs" / f"{flow.deployment}-{stamp}"
     log_dir = Path(log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     (log_dir / Path(path).name).write_text(flow.text, encoding="utf-8")

@@ -22,7 +22,8 @@ from typing import Any
 
 from schemas import messages as m
 
-__all__ = ["LIVELINESS", "PREFIX", "TOPICS", "Topic", "key", "match", "site_wildcard", "wildcard"]
+__all__ = ["LIVELINESS", "PREFIX", "TOPICS", "Topic", "bad_chunk", "key", "match", "site_wildcard",
+           "wildcard"]
 
 PREFIX = "rampguide"
 
@@ -96,7 +97,7 @@ def _topic(name: str) -> Topic:
         raise ValueError(f"unknown topic {name!r}; known: {', '.join(sorted(_ALL))}") from None
 
 
-def _bad_chunk(value: Any) -> str | None:
+def bad_chunk(value: Any) -> str | None:
     """Why value cannot be a key chunk, or None if it can."""
     if not isinstance(value, str):
         return f"must be a str, not {type(value).__name__}"
@@ -122,7 +123,7 @@ def _fill(name: str, fields: dict[str, Any], default: str | None) -> str:
                 raise ValueError(f"topic {name!r}: field {f!r} is missing")
             values[f] = default
             continue
-        why = _bad_chunk(fields[f])
+        why = bad_chunk(fields[f])
         if why:
             raise ValueError(f"topic {name!r}: field {f!r} = {fields[f]!r} {why}")
         values[f] = fields[f]
@@ -143,7 +144,7 @@ def site_wildcard(site: str | None = None) -> str:
     """Every key of one site, or of every site when site is None (for the recorder)."""
     if site is None:
         return PREFIX + "/*/**"
-    why = _bad_chunk(site)
+    why = bad_chunk(site)
     if why:
         raise ValueError(f"site {site!r} {why}")
     return f"{PREFIX}/{site}/**"
@@ -166,6 +167,6 @@ def match(key_expr: str) -> tuple[Topic, dict[str, str]] | None:
     that is not one of ours or is not concrete (contains a wildcard)."""
     for topic, rx in _MATCHERS:
         hit = rx.fullmatch(key_expr)
-        if hit and all(_bad_chunk(v) is None for v in hit.groupdict().values()):
+        if hit and all(bad_chunk(v) is None for v in hit.groupdict().values()):
             return topic, dict(hit.groupdict())
     return None

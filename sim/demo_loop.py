@@ -8,6 +8,7 @@ twin drives, then compares the closed-loop guided arm with the baseline arm of t
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -23,7 +24,11 @@ from rampguide import config
 from schemas.messages import Guidance, ObuInstruction, SimClock, Trajectories
 
 DATAFLOW = config.ROOT / "deploy" / "dataflow.toml"
-REPORT = config.ROOT / "out" / "twin-report.json"  # where deploy/dataflow.toml's twin writes
+
+
+def _report(deployment: str) -> Path:
+    """Where deploy/dataflow.toml's twin writes its report in this deployment."""
+    return config.ROOT / "out" / deployment / "twin-report.json"
 
 
 class _Watch:
@@ -72,22 +77,28 @@ class _Watch:
 def run_closed_loop(out_dir: Path, timeout_s: float = 600.0) -> dict[str, Any] | None:
     print(f"Part 1: the live system in closed loop ({DATAFLOW.relative_to(config.ROOT)}: "
           "twin -> guidance -> RSU gateway -> twin, recorded to MCAP)", flush=True)
-    REPORT.unlink(missing_ok=True)
+    # A deployment of its own: another demo (or the site's system) on this host is not joined.
+    deployment = f"demo-{os.getpid()}"
+    report = _report(deployment)
+    report.unlink(missing_ok=True)
     log_dir = out_dir / "logs"
     watch = _Watch()
     site = config.load().site.name
-    bus = busmod.Bus.open(None, "demo", "watch", site, heartbeat_period_s=None)
+    bus = busmod.Bus.open(busmod.zenoh_config({"deployment": deployment}), "demo", "watch",
+                          site, heartbeat_period_s=None, announce=False)  # watches only
     for topic, cb, extra in (("sim.clock", watch.on_clock, {}),
                              ("trajectories", watch.on_traj, {}),
                              ("guidance", watch.on_guidance, {}),
                              ("obu.instruction", watch.on_instruction, {"vehicle": None})):
         bus.subscribe(topic, cb, **extra)
+    print(f"  deployment '{deployment}' on the loopback bus", flush=True)
     sup = subprocess.Popen([sys.executable, "-m", "rampguide.cli", "run", str(DATAFLOW),
-                            "--log-dir", str(log_dir)], cwd=config.ROOT,
+                            "--log-dir", str(log_dir), "--deployment", deployment],
+                           cwd=config.ROOT,
                            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     t0 = time.monotonic()
     try:
-        while not REPORT.exists():
+        while not report.exists():
             if sup.poll() is not None:
                 print(f"  the supervisor stopped early (exit {sup.returncode}); logs in "
                       f"{log_dir}", flush=True)
@@ -107,8 +118,8 @@ def run_closed_loop(out_dir: Path, timeout_s: float = 600.0) -> dict[str, Any] |
                 sup.kill()
         bus.close()
     print(watch.line(), flush=True)
-    res = json.loads(REPORT.read_text())
-    recordings = sorted((config.ROOT / "out" / "recordings").glob("*.mcap"),
+    res = json.loads(report.read_text())
+    recordings = sorted((config.ROOT / "out" / "recordings" / deployment).glob("*.mcap"),
                         key=lambda p: p.stat().st_mtime)
     res["recording"] = str(recordings[-1]) if recordings else None
     res["log_dir"] = str(log_dir)

@@ -369,6 +369,7 @@ def main(argv: list[str] | None = None) -> int:
     if "obu_udp" in res:
         log.info("OBUs over UDP: %s", ", ".join(f"{k} {v}" for k, v in res["obu_udp"].items()))
     if args.report:
+        args.report.parent.mkdir(parents=True, exist_ok=True)
         args.report.write_text(json.dumps(res, indent=2, default=lambda x: None
                                           if isinstance(x, float) and math.isnan(x) else x))
     return 0

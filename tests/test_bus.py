@@ -442,3 +442,66 @@ def test_default_configuration_elects_a_rendezvous_host_and_meshes():
         for b in buses.values():
             b.close()
 
+
+
+def test_deployments_on_one_rendezvous_never_hear_each_other():
+    """Two deployments with the same site, services and instance names on one rendezvous (two
+    demos on one host): each hears only its own, on the wire its keys sit under its namespace,
+    and the unnamed deployment hears neither."""
+    rendezvous = f"tcp/127.0.0.1:{free_port()}"
+
+    def join(deployment: str, service: str) -> Bus:
+        return Bus.open(zenoh_config({"deployment": deployment}, rendezvous=rendezvous),
+                        service, "a", SITE, heartbeat_period_s=None, rendezvous=rendezvous)
+
+    buses = [join("one", "sim"), join("one", "guidance"), join("two", "sim"),
+             join("two", "guidance"), join("", "guidance")]
+    sim1, guid1, sim2, guid2, unnamed = buses
+    try:
+        wire: list[str] = []
+        lock = threading.Lock()
+        tap = zenoh.open(zenoh_config({"deployment": "", "mode": "client"},
+                                      rendezvous=rendezvous))
+
+        def on_wire(sample: zenoh.Sample) -> None:
+            with lock:
+                wire.append(str(sample.key_expr))
+
+        tap_sub = tap.declare_subscriber("**", on_wire)
+        boxes = {id(b): Inbox() for b in (guid1, guid2, unnamed)}
+        for b in (guid1, guid2, unnamed):
+            b.subscribe("trajectories", boxes[id(b)])
+        until_received(sim1, boxes[id(guid1)], "trajectories", traj())
+        until_received(sim2, boxes[id(guid2)], "trajectories", traj())
+        n1, n2 = len(boxes[id(guid1)].snapshot()), len(boxes[id(guid2)].snapshot())
+        for _ in range(5):
+            sim1.publish("trajectories", traj())
+        wait_for(lambda: len(boxes[id(guid1)].snapshot()) >= n1 + 5, what="deployment one")
+        time.sleep(0.3)
+        assert all(msg.source == "sim/a" for msg, _ in boxes[id(guid2)].snapshot())
+        assert len(boxes[id(guid2)].snapshot()) == n2  # nothing of deployment one
+        assert boxes[id(unnamed)].snapshot() == []
+        assert ("sim", "a") in guid1.alive(timeout_s=0.5)
+        assert unnamed.alive(service="sim", timeout_s=0.5) == []
+        with lock:
+            seen = set(wire)
+        assert "deployment/one/" + topics.key("trajectories", site=SITE) in seen
+        assert topics.key("trajectories", site=SITE) not in seen
+        tap_sub.undeclare()
+        tap.close()
+    finally:
+        for b in buses:
+            b.close()
+
+
+def test_the_deployment_comes_from_the_option_or_the_environment(monkeypatch):
+    monkeypatch.delenv(busmod.DEPLOYMENT_ENV, raising=False)
+    assert busmod.deployment_of(zenoh_config({})) == ""
+    assert busmod.deployment_of(zenoh_config({"deployment": "d1"})) == "d1"
+    monkeypatch.setenv(busmod.DEPLOYMENT_ENV, "d2")
+    assert busmod.deployment_of(zenoh_config({})) == "d2"
+    assert busmod.deployment_of(zenoh_config({"deployment": "d3"})) == "d3"
+    with pytest.raises(ValueError, match="must not contain"):
+        zenoh_config({"deployment": "a/b"})
+    args = busmod.add_zenoh_args(argparse.ArgumentParser()).parse_args(["--deployment", "x"])
+    assert busmod.deployment_of(zenoh_config(args)) == "x"

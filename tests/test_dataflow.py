@@ -3,6 +3,7 @@ file, the process and the key, so that whoever edits a deploy file on site can f
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -111,8 +112,12 @@ BROKEN = {
          "args, inputs, outputs, restart, env, zenoh"]),
     "unknown top-level key": (
         'sight = "t2"\n' + BASE,
-        ["flow.toml: error: key 'sight': unknown key 'sight'; allowed keys: site, workdir, "
-         "external_inputs, supervisor, defaults, process"]),
+        ["flow.toml: error: key 'sight': unknown key 'sight'; allowed keys: site, deployment, "
+         "workdir, external_inputs, supervisor, defaults, process"]),
+    "deployment that is not a key chunk": (
+        'deployment = "a/b"\n' + BASE,
+        ["flow.toml: error: key 'deployment': = 'a/b' must not contain '/' (it becomes a key "
+         "chunk)"]),
     "unknown key in an endpoint table": (
         BASE.replace('inputs = ["trajectories"]',
                      'inputs = [{ topic = "trajectories", typ = "Trajectories" }]'),
@@ -252,11 +257,27 @@ inputs = ["health"]
     assert b.command("t1") == ["prog", "--verbose", "--mode", "client",
                                "--connect", "tcp/127.0.0.1:7447"]
     assert (a.restart, b.restart) == ("always", "never")
-    env = a.environment("t1", base={"PATH": "/bin"})
+    env = a.environment("t1", base={"PATH": "/bin"}, deployment="d1")
     assert env == {"PATH": "/bin", "PYTHONUNBUFFERED": "1", "LEVEL": "debug", "SHARED": "x",
-                   "RAMPGUIDE_SITE": "t1", "RAMPGUIDE_PROCESS": "a"}
+                   "RAMPGUIDE_SITE": "t1", "RAMPGUIDE_DEPLOYMENT": "d1",
+                   "RAMPGUIDE_PROCESS": "a"}
     assert [e.name for e in a.outputs] == ["health"]
     assert flow.workdir == tmp_path.resolve()
+
+
+def test_the_deployment_is_the_files_name_unless_it_names_one(tmp_path):
+    path = write(tmp_path, BASE)
+    flow = dfmod.load(path)
+    assert flow.deployment == path.stem
+    named = dfmod.load(write(tmp_path, 'deployment = "north-ramp"\n' + BASE))
+    assert named.deployment == "north-ramp"
+    p = named.processes[0]
+    shaped = dataclasses.replace(p, args=("--out", "out/{deployment}/x"))
+    assert named.command(shaped)[-2:] == ["--out", "out/north-ramp/x"]
+    assert named.environment(p)["RAMPGUIDE_DEPLOYMENT"] == "north-ramp"
+    assert named.with_deployment("demo-7").deployment == "demo-7"
+    with pytest.raises(ValueError, match="must not contain"):
+        named.with_deployment("a*b")
 
 
 def test_check_modules_names_the_process_whose_module_is_missing(tmp_path):

@@ -79,43 +79,67 @@ def _recorded(path: Path, topic_name: str) -> list:
     return out
 
 
-def test_deploy_file_closed_loop_then_recorded_advice_replays_identically(tmp_path):
+SETS = [a for s in SHORT for a in ("--set", s)]
+
+
+def _short_flow(folder: Path, hub: int, seed: int = 1) -> Path:
+    """deploy/dataflow.toml on the short run, every process on the hub at loopback port hub, the
+    twin's report at folder/twin.json and the recording in folder/rec."""
     flow = tomllib.loads((config.ROOT / "deploy" / "dataflow.toml").read_text())
     flow["workdir"] = str(config.ROOT)
     # a loaded machine: the recorder writes its backlog before it finishes the file, which can
     # take longer than the deploy file's grace period (then SIGKILL leaves it unfinished)
     flow.setdefault("supervisor", {})["grace_s"] = 30.0
-    hub = free_port()
-    report = tmp_path / "twin.json"
-    rec_dir = tmp_path / "rec"
-    sets = [a for s in SHORT for a in ("--set", s)]
+    folder.mkdir(parents=True, exist_ok=True)
     for proc in flow["process"]:
         proc["zenoh"] = {"listen": [f"tcp/127.0.0.1:{free_port()}"],
                          "connect": [f"tcp/127.0.0.1:{hub}"]}
         if proc["name"] == "recorder":
-            proc["args"] = ["--site", "{site}", "--out", str(rec_dir), "--no-fsync"]
+            proc["args"] = ["--site", "{site}", "--out", str(folder / "rec"), "--no-fsync"]
         else:
-            proc["args"] = list(proc.get("args", [])) + sets
+            proc["args"] = list(proc.get("args", [])) + SETS
         if proc["name"] == "twin":
-            proc["args"] += ["--report", str(report)]
+            proc["args"] += ["--report", str(folder / "twin.json"), "--seed", str(seed)]
             proc["restart"] = "never"
-    flow_path = tmp_path / "flow.toml"
+    flow_path = folder / "flow.toml"
     _write_dataflow(flow, flow_path)
+    return flow_path
+
+
+def _supervise(flow_path: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "rampguide.cli", "run", str(flow_path),
+                             "--log-dir", str(flow_path.parent / "logs"), *extra],
+                            cwd=config.ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def _stop(sup: subprocess.Popen) -> str:
+    if sup.poll() is None:
+        sup.send_signal(signal.SIGINT)
+    out, _ = sup.communicate(timeout=60)
+    return out
+
+
+def test_deploy_file_closed_loop_then_recorded_advice_replays_identically(tmp_path):
+    hub = free_port()
+    flow_path = _short_flow(tmp_path, hub)
+    report = tmp_path / "twin.json"
+    rec_dir = tmp_path / "rec"
+    sets = SETS
 
     site = config.load().site.name
-    watcher = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "test", "watch", site,
-                              heartbeat_period_s=None)
+    deployment = tomllib.loads(flow_path.read_text())["deployment"]
+    watcher = busmod.Bus.open(busmod.loopback_config(hub, mode="router", deployment=deployment),
+                              "test", "watch", site, heartbeat_period_s=None,
+                              announce=False)  # a watcher, not an instance of the deployment
     seen_instr = []
     watcher.subscribe("obu.instruction", lambda m, _k: seen_instr.append(m), vehicle=None)
-    sup = subprocess.Popen([sys.executable, "-m", "rampguide.cli", "run", str(flow_path),
-                            "--log-dir", str(tmp_path / "logs")], cwd=config.ROOT,
-                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    sup = _supervise(flow_path)
     try:
         assert wait_for(report.exists, 180), "the twin did not finish"
         time.sleep(1.5)  # let the recorder take the last cycles
     finally:
-        sup.send_signal(signal.SIGINT)
-        out, _ = sup.communicate(timeout=60)
+        out = _stop(sup)
         watcher.close()
     assert sup.returncode == 0, out
 
@@ -160,3 +184,48 @@ def test_deploy_file_closed_loop_then_recorded_advice_replays_identically(tmp_pa
         f = fresh[g.cycle]
         assert (f.t_ns, f.target_id) == (g.t_ns, g.target_id)
         assert f.advice == g.advice, f"cycle {g.cycle} differs"
+
+
+def test_two_deployments_on_one_bus_each_keep_to_their_own(tmp_path):
+    """Two closed loops of the same deploy file at once, as deployments 'one' and 'two' on one
+    hub (two demos on one host): each twin's fuel is that of its own solo run, and each
+    recording holds its own deployment's traffic only (one twin's sequence on each key, no
+    message of the other's)."""
+    hub = free_port()
+    router = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "test", "hub",
+                             config.load().site.name, heartbeat_period_s=None)
+    runs = {name: (tmp_path / name, seed) for name, seed in (("one", 1), ("two", 2))}
+    sups = {name: _supervise(_short_flow(folder, hub, seed), "--deployment", name)
+            for name, (folder, seed) in runs.items()}
+    outs = {}
+    try:
+        assert wait_for(lambda: all((f / "twin.json").exists() for f, _ in runs.values()), 180), \
+            "the twins did not finish"
+        time.sleep(1.5)  # let the recorders take the last cycles
+    finally:
+        for name, sup in sups.items():
+            outs[name] = _stop(sup)
+        router.close()
+    import json
+
+    for name, (folder, seed) in runs.items():
+        assert sups[name].returncode == 0, outs[name]
+        res = json.loads((folder / "twin.json").read_text())
+        solo = run_arm(config.load(overrides=SHORT), seed, True)
+        assert res["missed_cycles"] == 0 and res["fuel_g"] == pytest.approx(solo.fuel_g,
+                                                                              rel=1e-9), name
+        logs = sorted((folder / "rec").glob("*.mcap"))
+        assert logs, name
+        per_key: dict[tuple[str, str], list[int]] = {}
+        for log in logs:
+            with open(log, "rb") as fh:
+                for _schema, channel, message in make_reader(fh).iter_messages():
+                    hit = topics.match(channel.topic)
+                    if hit is None or hit[0].type is None:
+                        continue
+                    msg = decode(message.data, hit[0].type)
+                    per_key.setdefault((channel.topic, msg.source), []).append(msg.seq)
+        traj = per_key[(topics.key("trajectories", site=config.load().site.name), "twin/1")]
+        assert len(traj) > 100, name
+        for key, seqs in per_key.items():  # one producer per key and source: never two twins'
+            assert seqs == sorted(set(seqs)), f"{name}: {key} holds two sequences"

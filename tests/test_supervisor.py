@@ -5,6 +5,7 @@ timings shrunk so the whole file takes seconds."""
 from __future__ import annotations
 
 import json
+import logging
 import os
 import queue
 import signal
@@ -79,6 +80,14 @@ def flow_text(*processes: dict[str, object], extra: str = "") -> str:
             else:
                 out.append(f"{k} = {toml_str(str(v))}")
     return "\n".join(out) + "\n"
+
+
+def private_bus(port: int | None = None) -> str:
+    """[defaults.zenoh] on a loopback port of the test's own (main_run looks on the bus for its
+    deployment before it starts anything: never the machine's rendezvous)."""
+    port = port or free_port()
+    return (f'[defaults.zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n'
+            f'connect = ["tcp/127.0.0.1:{port}"]\n')
 
 
 def child(name: str, code: str, *args: object, restart: str = "on-failure") -> dict[str, object]:
@@ -293,7 +302,8 @@ def test_shutdown_sends_sigterm_then_kills_what_ignores_it_after_the_grace_perio
 def test_the_supervisor_process_exits_0_on_sigint_with_every_child_gone(tmp_path):
     path = tmp_path / "flow.toml"
     path.write_text(flow_text(child("polite", POLITE, tmp_path / "polite.pid"),
-                              child("stubborn", STUBBORN, tmp_path / "stubborn.pid")))
+                              child("stubborn", STUBBORN, tmp_path / "stubborn.pid"),
+                              extra=private_bus()))
     logs = tmp_path / "logs"
     code = ("import sys; from rampguide.supervisor import main_run; "
             "sys.exit(main_run(sys.argv[1], sys.argv[2], grace_s=0.5))")
@@ -391,3 +401,30 @@ def test_two_clients_exchange_a_message_through_the_router(tmp_path):
             router.kill()
         router.wait(5)
         reader.join(5)
+
+
+def test_a_deployment_already_on_the_bus_is_not_started_twice(tmp_path, caplog):
+    """The same deploy file started twice on one bus would merge its twin processes: the second
+    start is refused with the way out; under another deployment name it runs."""
+    from rampguide import bus as busmod
+    from rampguide.supervisor import main_run
+
+    hub = free_port()
+    path = tmp_path / "north.toml"
+    marker = tmp_path / "ran"
+    path.write_text(flow_text(child("once", f"open({str(marker)!r}, 'w').close()",
+                                    restart="never"), extra=private_bus(hub)))
+    first = busmod.Bus.open(busmod.loopback_config(hub, mode="router", deployment="north"),
+                            "guidance", "a", "t1", heartbeat_period_s=None)
+    try:
+        with caplog.at_level(logging.ERROR, logger="rampguide.supervisor"):
+            assert main_run(path, tmp_path / "logs1") == 2
+        assert not marker.exists()
+        assert ("deployment 'north' is already running on this bus (alive: t1 guidance/a)"
+                in caplog.text)
+        assert "--deployment NAME" in caplog.text
+        assert main_run(path, tmp_path / "logs2", deployment="north-2") == 0
+        assert marker.exists()
+        assert main_run(path, tmp_path / "logs3", deployment="a/b") == 2
+    finally:
+        first.close()
