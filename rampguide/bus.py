@@ -350,6 +350,7 @@ class Bus:
         self.source = f"{service}/{instance}"
         self.role = role
         self.healthy = True
+        self.unhealthy_reason = ""  # what the heartbeat says while healthy is False
         self.log = logging.getLogger(f"rampguide.{service}")
         self._owns_session = owns_session
         self._lock = threading.Lock()          # counters, log throttling, subscriptions
@@ -572,7 +573,8 @@ class Bus:
                 self.publish("health", Heartbeat(
                     service=self.service, instance=self.instance, pid=os.getpid(),
                     role=self.role, healthy=bool(self.healthy),
-                    counters=self.heartbeat_counters()),
+                    counters=self.heartbeat_counters(),
+                    reason="" if self.healthy else str(self.unhealthy_reason)),
                     service=self.service, instance=self.instance)
             except Exception as e:
                 if self._closed:

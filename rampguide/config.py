@@ -332,6 +332,19 @@ PARAM_KEYS: tuple[Key, ...] = (
         "0: the detector sees each frame at its own size only; a share of the frame's height: "
         "it also sees the frame at half the size, and its boxes at least that tall are taken in "
         "(vehicles that fill much of a low pole's view; services/perception/scales.py)", 0, 1),
+    # Time-ordered inputs (rampguide/timegate.py): guidance's trajectories, the gateway's guidance
+    Key("input.clock", str,
+        "what bounds the times of a time-ordered input: 'stream' its own recent times (a "
+        "simulation or a replay, whose times need not be the wall clock's); 'wall' also the "
+        "wall clock (a real site)", choices=("stream", "wall")),
+    Key("input.max_step_s", float,
+        "a message more than this past the newest accepted time of its input is dropped and "
+        "never adopted, s", 0.5, 3600),
+    Key("input.ahead_s", float,
+        "input.clock wall: a message more than this past the wall clock is dropped, s", 0, 60),
+    Key("input.resync_after", int,
+        "this many consecutive dropped messages that agree with each other re-synchronise the "
+        "input where their producer restarted or the stream went back in time", 1, 100),
     # The RSU gateway (services/rsu_gateway, docs/LIVE.md and docs/OBU_PROTOCOL.md)
     Key("rsu_gateway.clock", str,
         "the gateway's clock for the radio: 'wall' on a real site; 'sim' follows the twin's "

@@ -289,7 +289,8 @@ class ObuBindings(Message, kw_only=True, frozen=True):
 
 class Heartbeat(Message, kw_only=True, frozen=True):
     """A service instance's periodic sign of life, with its counters (messages published,
-    received, dropped): a supervisor sees not only that a service runs but whether it works."""
+    received, dropped): a supervisor sees not only that a service runs but whether it works.
+    reason: why it is not healthy ('' when it is)."""
 
     service: Name
     instance: Name
@@ -297,6 +298,7 @@ class Heartbeat(Message, kw_only=True, frozen=True):
     role: Role
     healthy: bool
     counters: dict[str, int]
+    reason: str = ""
 
 
 class Control(Message, kw_only=True, frozen=True):

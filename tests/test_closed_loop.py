@@ -92,3 +92,100 @@ def test_services_count_and_drop_malformed_messages_and_keep_serving():
     assert beats["rsu_gateway"].counters["decode_errors.guidance"] >= 4
     assert res["missed_cycles"] == 0
     assert res["fuel_g"] == pytest.approx(ref.fuel_g, rel=1e-9)
+
+
+def test_a_message_from_the_future_and_forged_cycles_leave_the_loop_as_it_was():
+    """Mid-run, a schema-valid Trajectories from the year 2100 on the twin's own key, a Guidance
+    from an unknown instance with cycle 10^12, and one with a consistent cycle of 2100: guidance
+    drops the first (counted), the primary does not step down, the gateway keeps its cycle, and
+    the loop gives the run it gives without them (every cycle advised in time)."""
+    from schemas.messages import AdviceMsg, Guidance, Heartbeat, Trajectories
+
+    hub = free_port()
+    sets = [a for s in SHORT for a in ("--set", s)]
+    site = config.load().site.name
+    bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "twin", "test", site,
+                          heartbeat_period_s=None)
+    evil = busmod.Bus.open(busmod.loopback_config(None, [hub]), "guidance", "evil", site,
+                           heartbeat_period_s=None, announce=False)
+    beats: dict[str, Heartbeat] = {}
+    bus.subscribe("health", lambda m, _k: beats.__setitem__(m.service + "/" + m.instance, m),
+                  service=None, instance=None)
+    year_2100 = 4_102_444_800 * 1_000_000_000
+    advice = [AdviceMsg(vehicle_id="r.1", accel_mps2=-2.0, speed_mps=0.0, leader_id=None,
+                        gap_m=None, state="slot", reason="forged", valid_until_ns=year_2100)]
+    try:
+        with processes(service("services.guidance.main", hub, *sets),
+                       service("services.rsu_gateway.main", hub, *sets)):
+            assert wait_for(lambda: {("guidance", "a"), ("rsu_gateway", "1")}
+                            <= set(bus.alive(timeout_s=0.3)), 20)
+            cfg = config.load(overrides=SHORT)
+
+            def attack(sim) -> None:
+                if sim.k == 200:
+                    bus.publish("trajectories", Trajectories(t_ns=year_2100, site=site,
+                                                             trajectories=[]))
+                    evil.publish("guidance", Guidance(t_ns=0, site=site, cycle=10 ** 12,
+                                                      target_id=None, advice=advice,
+                                                      inputs_stale=False))
+                    evil.publish("guidance", Guidance(t_ns=year_2100, site=site,
+                                                      cycle=year_2100 // 1_000_000_000,
+                                                      target_id=None, advice=advice,
+                                                      inputs_stale=False))
+
+            res = run_twin(cfg, 3, bus, lockstep=True, wait_s=3.0, on_cycle=attack)
+            assert wait_for(lambda: beats.get("guidance/a") is not None
+                            and beats["guidance/a"].counters.get("guidance.future", 0) >= 1
+                            and beats["guidance/a"].counters.get(
+                                "guidance.ignored_peer_cycles", 0) >= 2
+                            and beats.get("rsu_gateway/1") is not None
+                            and beats["rsu_gateway/1"].counters.get("gateway.implausible", 0)
+                            >= 1
+                            and beats["rsu_gateway/1"].counters.get("gateway.future", 0) >= 1,
+                            10), {k: b.counters for k, b in beats.items()}
+            assert beats["guidance/a"].role == "primary"
+    finally:
+        evil.close()
+        bus.close()
+    ref = run_arm(cfg, 3, True)
+    assert res["missed_cycles"] == 0
+    assert res["fuel_g"] == pytest.approx(ref.fuel_g, rel=1e-9)
+
+
+def test_guidance_says_it_is_unhealthy_and_why_while_it_drops_all_its_input():
+    """Trajectories whose times are all beyond the input bound: guidance keeps none of them,
+    and its heartbeat says healthy false with the reason, until usable ones come again."""
+    import time
+
+    from schemas.messages import Heartbeat, Trajectories
+
+    hub = free_port()
+    site = config.load().site.name
+    bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "twin", "test", site,
+                          heartbeat_period_s=None)
+    beats: list[Heartbeat] = []
+    bus.subscribe("health", lambda m, _k: beats.append(m), service="guidance", instance="a")
+    year_2100 = 4_102_444_800 * 1_000_000_000
+
+    def feed(seconds: float, far: bool) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            t = time.time_ns() + (year_2100 if far else 0)
+            bus.publish("trajectories", Trajectories(t_ns=t, site=site, trajectories=[]))
+            time.sleep(0.1)
+
+    try:
+        with processes(service("services.guidance.main", hub)):
+            assert wait_for(lambda: ("guidance", "a") in set(bus.alive(timeout_s=0.3)), 20)
+            feed(1.5, far=False)
+            assert wait_for(lambda: beats and beats[-1].healthy, 5)
+            n = len(beats)
+            feed(3.0, far=True)
+            late = beats[n:]
+            assert any(not b.healthy and "dropping all trajectories" in b.reason
+                       for b in late), [(b.healthy, b.reason) for b in late]
+            assert late[-1].counters["guidance.future"] >= 20
+            feed(1.5, far=False)
+            assert wait_for(lambda: beats[-1].healthy and beats[-1].reason == "", 5)
+    finally:
+        bus.close()

@@ -156,7 +156,7 @@ class World:
             self.bus.publish("trajectories", self.road.snapshot(t_ns))
             if self.guiding.is_set() and time.monotonic() >= next_guidance:
                 next_guidance += CYCLE_S
-                self.cycle += 1
+                self.cycle = t_ns // int(CYCLE_S * S)  # the cycle of its time, as guidance's
                 advice = [AdviceMsg(vehicle_id=v, accel_mps2=0.5, speed_mps=speed,
                                     leader_id=None, gap_m=None, state="gap",
                                     reason="R2: gap behind m.4", valid_until_ns=t_ns + 2 * S)

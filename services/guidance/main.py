@@ -54,7 +54,11 @@ class GuidanceService:
         self.primary_last_mono = time.monotonic()
         self.published_cycle = -1
         self.pending: Guidance | None = None       # standby: computed, not published
-        self.last_input_mono: float | None = None
+        self.last_input_mono: float | None = None  # trajectories last accepted
+        self.last_seen_mono: float | None = None   # trajectories last received
+        self.ignored_peer_cycles = 0
+        self.ignored_logged_mono = 0.0
+        self.dropped_logged_mono = 0.0
         self.alive: set[str] = set()
         self.stop = threading.Event()
         self.tick_s = min(0.1, cycle_s / 4)
@@ -72,6 +76,7 @@ class GuidanceService:
         self.watchdog = threading.Thread(target=self._watch, name="guidance-watchdog",
                                          daemon=True)
         self.watchdog.start()
+        bus.add_counters(self.counters)
         log.info("guidance %s started as %s", self.me, self.role)
 
     # -- bus callbacks -----------------------------------------------------------------------
@@ -90,10 +95,17 @@ class GuidanceService:
                     log.warning("primary %s is gone (liveliness token dropped)", instance)
                     self._maybe_promote("primary gone")
 
-    def on_trajectories(self, msg: Trajectories, _key: str) -> None:
+    def on_trajectories(self, msg: Trajectories, key: str) -> None:
         with self.lock:
-            self.last_input_mono = time.monotonic()
-            g = self.node.on_trajectories(msg)
+            now_mono = time.monotonic()
+            self.last_seen_mono = now_mono
+            before = self.node.counters.future
+            g = self.node.on_trajectories(msg, now_ns=time.time_ns())
+            if self.node.last_dropped is not None:
+                if self.node.counters.future != before:
+                    self._report_dropped(key, msg)
+                return
+            self.last_input_mono = now_mono
             if g is None:
                 return
             self._cycle(g)
@@ -138,11 +150,20 @@ class GuidanceService:
         self.published_cycle = g.cycle
         self.pending = None
 
-    def on_guidance(self, msg: Guidance, _key: str) -> None:
+    def on_guidance(self, msg: Guidance, key: str) -> None:
         instance = msg.source.split("/", 1)[-1]
         if instance == self.me:
             return
         with self.lock:
+            why = self._implausible(msg)
+            if why:
+                self.ignored_peer_cycles += 1
+                now = time.monotonic()
+                if now - self.ignored_logged_mono > busmod.LOG_INTERVAL_S:
+                    self.ignored_logged_mono = now
+                    log.warning("ignored guidance on %s from %s: %s (%d ignored so far)", key,
+                                msg.source, why, self.ignored_peer_cycles)
+                return
             self.primary = instance
             self.primary_last_mono = time.monotonic()
             self.primary_last_cycle = max(self.primary_last_cycle, msg.cycle)
@@ -156,6 +177,37 @@ class GuidanceService:
                 log.warning("instance %s publishes cycle %d: stepping down to standby",
                             instance, msg.cycle)
                 self.role = self.bus.role = "standby"
+
+    def _implausible(self, msg: Guidance) -> str:
+        """Why a peer's cycle cannot be one this instance would compute ('' if it can): a cycle
+        that does not match its time, or a time beyond this instance's input gate (the newest
+        trajectories it accepted plus input.max_step_s): a forged or corrupt cycle must not make
+        the primary step down."""
+        if self.node.cycle_of(msg.t_ns) != msg.cycle:
+            return f"cycle {msg.cycle} is not that of its time t_ns {msg.t_ns}"
+        last = self.node.last_input_ns
+        if last is not None and msg.t_ns > last + self.node.gate.max_step_ns:
+            return (f"t_ns {msg.t_ns} is {(msg.t_ns - last) / 1e9:.0f} s past the newest "
+                    "trajectories here")
+        return ""
+
+    def _report_dropped(self, key: str, msg: Trajectories) -> None:
+        now = time.monotonic()
+        if now - self.dropped_logged_mono > busmod.LOG_INTERVAL_S:
+            self.dropped_logged_mono = now
+            last = self.node.last_input_ns
+            log.warning("dropped trajectories on %s from %s: t_ns %d is beyond the input bound "
+                        "(newest accepted %s; input.max_step_s, input.clock); %d dropped so far",
+                        key, msg.source, msg.t_ns, "none" if last is None else str(last),
+                        self.node.counters.future)
+
+    def counters(self) -> dict[str, int]:
+        c = self.node.counters
+        return {"guidance.cycles": c.cycles, "guidance.stale_cycles": c.stale_cycles,
+                "guidance.rejected_inputs": c.rejected_inputs,
+                "guidance.out_of_order": c.out_of_order, "guidance.future": c.future,
+                "guidance.resyncs": c.resyncs,
+                "guidance.ignored_peer_cycles": self.ignored_peer_cycles}
 
     def on_control(self, msg: Control, _key: str) -> None:
         with self.lock:
@@ -229,7 +281,16 @@ class GuidanceService:
                         log.warning("no trajectories for %.1f s: withdrawing advice",
                                     silent_ns / 1e9)
                         self._publish(g)
-                self.bus.healthy = fresh or self.last_input_mono is None
+                seen = (self.last_seen_mono is not None
+                        and now - self.last_seen_mono < 2 * self.node.params.cycle_s)
+                if seen and not fresh:
+                    src, t_ns = self.node.last_dropped or ("", 0)
+                    self.bus.unhealthy_reason = (
+                        f"dropping all trajectories: the last from {src or 'its source'} at "
+                        f"t_ns {t_ns} is outside the input bound")
+                else:
+                    self.bus.unhealthy_reason = "no trajectories for two cycles"
+                self.bus.healthy = fresh or self.last_seen_mono is None
 
     def close(self) -> None:
         self.stop.set()

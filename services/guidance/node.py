@@ -6,6 +6,8 @@ Cycles are numbered by the time the trajectories refer to: cycle k covers messag
 [k * cycle, (k + 1) * cycle). A cycle's advice is computed from the first trajectories of that
 cycle. Two instances fed the same messages therefore compute the same cycles with the same
 numbers, which is what lets a standby take over at a cycle boundary without a gap or a double.
+Message times pass a TimeGate (rampguide/timegate.py, config keys input.*): one message from the
+future is dropped and counted, never adopted, and a twin that starts a new run is followed.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 
 from rampguide.config import Config
+from rampguide.timegate import FUTURE, TimeGate
 from schemas.messages import AdviceMsg, Guidance, Trajectories
 from services.guidance.core import (
     Geometry,
@@ -28,6 +31,8 @@ from services.guidance.core import (
 class NodeCounters:
     cycles: int = 0
     out_of_order: int = 0
+    future: int = 0
+    resyncs: int = 0
     rejected_inputs: int = 0
     stale_cycles: int = 0
 
@@ -46,17 +51,33 @@ class GuidanceNode:
         self.last_input_ns: int | None = None
         self.last_advice: list[AdviceMsg] = []
         self.counters = NodeCounters()
+        self.gate = TimeGate.from_config(cfg.params)
+        # The last input dropped for its time (source, t_ns), for the health report.
+        self.last_dropped: tuple[str, int] | None = None
 
     def cycle_of(self, t_ns: int) -> int:
         return t_ns // self.cycle_ns
 
-    def on_trajectories(self, msg: Trajectories) -> Guidance | None:
+    def on_trajectories(self, msg: Trajectories, now_ns: int | None = None) -> Guidance | None:
         """The Guidance of a new cycle when `msg` opens one, else None. Messages older than the
-        newest seen are counted and ignored (a replayed or delayed duplicate must not rewind)."""
-        if self.last_input_ns is not None and msg.t_ns < self.last_input_ns:
-            self.counters.out_of_order += 1
+        newest seen are counted and ignored (a replayed or delayed duplicate must not rewind);
+        so are messages beyond the gate's bound (now_ns: the wall clock, for input.clock
+        wall)."""
+        resyncs = self.gate.resyncs
+        verdict = self.gate.judge(msg.t_ns, source=msg.source, seq=msg.seq, now_ns=now_ns)
+        if verdict is not None:
+            if verdict == FUTURE:
+                self.counters.future += 1
+            else:
+                self.counters.out_of_order += 1
+            self.last_dropped = (msg.source, msg.t_ns)
             return None
-        self.last_input_ns = msg.t_ns
+        if self.gate.resyncs != resyncs:  # a new run of the stream: its cycles start afresh
+            self.counters.resyncs += 1
+            self.last_cycle = None
+            self.memory = {}
+        self.last_dropped = None
+        self.last_input_ns = self.gate.last_ns
         cycle = self.cycle_of(msg.t_ns)
         if self.last_cycle is not None and cycle <= self.last_cycle:
             return None

@@ -5,6 +5,11 @@ validly in this one gets an explicit withdrawal, so a driver is never left with 
 nobody stands behind any more. Which OBU a vehicle carries is the caller's (obu_of; by default
 the vehicle's own id, as the twin's equipped vehicles carry theirs); binding perceived tracks to
 the OBUs heard over the radio is services/rsu_gateway/binding.py.
+
+Cycles are taken in order, newest first; with a cycle length and a TimeGate
+(rampguide/timegate.py) a cycle that is not that of its time, or whose time is beyond the gate's
+bound, is dropped and counted: one forged or corrupt guidance message cannot move the cycle
+past everything real.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 
+from rampguide.timegate import FUTURE, TimeGate
 from schemas.messages import Guidance, ObuInstruction
 
 
@@ -21,19 +27,43 @@ class GatewayCounters:
     instructions: int = 0
     withdrawals: int = 0
     out_of_order: int = 0
+    implausible: int = 0   # cycle not that of its time
+    future: int = 0        # time beyond the gate's bound
+    resyncs: int = 0
 
 
 class Gateway:
-    def __init__(self, obu_of: Callable[[str], str] | None = None) -> None:
+    def __init__(self, obu_of: Callable[[str], str] | None = None, *,
+                 cycle_ns: int | None = None, gate: TimeGate | None = None) -> None:
         self.instructed: set[str] = set()
         self.last_cycle: int | None = None
         self.counters = GatewayCounters()
         self._obu_of = obu_of
+        self.cycle_ns = cycle_ns
+        self.gate = gate
+        self.last_dropped: str = ""  # why the last guidance was dropped ('' if it was not)
 
     def obu_of(self, vehicle_id: str) -> str:
         return vehicle_id if self._obu_of is None else self._obu_of(vehicle_id)
 
-    def on_guidance(self, g: Guidance) -> list[ObuInstruction]:
+    def on_guidance(self, g: Guidance, now_ns: int | None = None) -> list[ObuInstruction]:
+        """The instructions of one guidance cycle (none for a cycle out of order or dropped;
+        now_ns: the wall clock, for a gate that keeps it)."""
+        self.last_dropped = ""
+        if self.cycle_ns and g.t_ns // self.cycle_ns != g.cycle:
+            self.counters.implausible += 1
+            self.last_dropped = f"cycle {g.cycle} is not that of its time t_ns {g.t_ns}"
+            return []
+        if self.gate is not None:
+            resyncs = self.gate.resyncs
+            verdict = self.gate.judge(g.t_ns, source=g.source, seq=g.seq, now_ns=now_ns)
+            if verdict == FUTURE:
+                self.counters.future += 1
+                self.last_dropped = f"t_ns {g.t_ns} is beyond the input bound"
+                return []
+            if verdict is None and self.gate.resyncs != resyncs:
+                self.counters.resyncs += 1
+                self.last_cycle = None
         if self.last_cycle is not None and g.cycle <= self.last_cycle:
             self.counters.out_of_order += 1
             return []

@@ -33,6 +33,7 @@ import msgspec
 
 from rampguide import bus as busmod
 from rampguide import config, service
+from rampguide.timegate import TimeGate
 from schemas.messages import (
     Control,
     Guidance,
@@ -178,7 +179,9 @@ class GatewayService:
         s = cfg.site
         self.geo = Geometry.of_site(s)
         self.binder = Binder(binding_config(p), self.geo) if radio is not None else None
-        self.core = Gateway(obu_of=self._obu_of)
+        self.core = Gateway(obu_of=self._obu_of, cycle_ns=int(round(self.cycle_s * 1e9)),
+                            gate=TimeGate.from_config(p))
+        self._dropped_logged = 0.0
         self.last_guidance_ns = self.clock()
         self.last_t_ns = 0
         self.distance_to_merge_m: dict[str, float] = {}
@@ -301,12 +304,27 @@ class GatewayService:
                     dist[t.vehicle_id] = max(0.0, end_m - station)
             self.distance_to_merge_m = dist
 
-    def on_guidance(self, g: Guidance, _key: str) -> None:
-        self.clock.observe(g.t_ns)
+    def on_guidance(self, g: Guidance, key: str) -> None:
         with self.lock:
+            out = self.core.on_guidance(g, now_ns=time.time_ns())
+            if self.core.last_dropped:
+                # Neither the cycle nor the clock moves for it; the heartbeat says so while
+                # nothing else arrives.
+                self.bus.healthy = False
+                self.bus.unhealthy_reason = (f"dropping guidance: from {g.source} on {key}: "
+                                             f"{self.core.last_dropped}")
+                now = time.monotonic()
+                if now - self._dropped_logged > busmod.LOG_INTERVAL_S:
+                    self._dropped_logged = now
+                    c = self.core.counters
+                    log.warning("dropped guidance on %s from %s: %s (%d dropped so far)", key,
+                                g.source, self.core.last_dropped, c.implausible + c.future)
+                return
+            self.bus.healthy = True
+            self.clock.observe(g.t_ns)
             self.last_guidance_ns = self.clock()
             self.last_t_ns = g.t_ns
-            self._publish(self.core.on_guidance(g))
+            self._publish(out)
 
     def _deliver(self, instructions: list[ObuInstruction]) -> list[tuple[str, str | None]]:
         """Send instructions by radio: what became of each (ObuInstruction.radio) and the OBU
