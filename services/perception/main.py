@@ -145,6 +145,11 @@ def main(argv: list[str] | None = None) -> int:
                  args.instance, dataclasses.asdict(pipe.counters), size_mismatch,
                  dataclasses.asdict(src.counters),
                  dataclasses.asdict(pipe.stabilizer.counters) if pipe.stabilizer else "off")
+    if t0_ns is None and not stop.is_set():
+        log.error("perception %s: no frame of %s could be read (%d unreadable, %d read "
+                  "failures): nothing was published", args.instance, args.source,
+                  src.counters.bad_frames, src.counters.read_failures)
+        return 1
     return 0
 
 

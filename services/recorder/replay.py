@@ -263,13 +263,23 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     return p
 
 
-def _recorded_site(files: Sequence[Path]) -> str | None:
+def _recorded_site(files: Sequence[Path]) -> str:
+    """The site of the first recorded key; a ValueError saying why there is none (a file cut
+    short before its first message is named as such)."""
+    cut = []
     for f in files:
-        for ch in info(f)["channels"]:
+        d = info(f)
+        for ch in d["channels"]:
             hit = registry.match(ch["key"])
             if hit is not None and "site" in hit[1]:
                 return hit[1]["site"]
-    return None
+        if not d["valid_summary"] and not d["messages"]:
+            cut.append(f"{f}: no message could be read: {d['problem'] or 'it ends at byte '}"
+                       f"{'' if d['problem'] else d['read_up_to']}")
+    if cut:
+        raise ValueError("; ".join(cut) + " (rampguide log info FILE says what a recording "
+                         "holds)")
+    raise ValueError("no recorded key names a site: give --site")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -282,8 +292,6 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     try:
         site = args.site or _recorded_site(args.files)
-        if site is None:
-            raise ValueError("no recorded key names a site: give --site")
         _selector(wanted)  # a bad filter is reported before the bus is joined
         bus = Bus.open(zenoh_config(args), "replay", args.instance, site)
     except (LogError, ValueError) as e:
