@@ -56,6 +56,7 @@ Tests never use the rendezvous port: `loopback_config` builds a configuration fo
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import json
 import logging
 import math
@@ -76,6 +77,7 @@ __all__ = [
     "ANY_LOOPBACK_PORT",
     "DEFAULT_RENDEZVOUS",
     "DEPLOYMENT_ENV",
+    "PUBLISHERS_ENV",
     "MODES",
     "Bus",
     "Subscription",
@@ -95,6 +97,7 @@ DEFAULT_RENDEZVOUS = f"tcp/127.0.0.1:{RENDEZVOUS_PORT}"
 ANY_LOOPBACK_PORT = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
 DEPLOYMENT_ENV = "RAMPGUIDE_DEPLOYMENT"
+PUBLISHERS_ENV = "RAMPGUIDE_PUBLISHERS"
 _NAMESPACE_ROOT = "deployment"
 ROLES = ("primary", "standby", "")
 
@@ -337,8 +340,10 @@ class Bus:
 
     def __init__(self, session: zenoh.Session, service: str, instance: str, site: str, *,
                  heartbeat_period_s: float | None = 1.0, role: str = "",
-                 owns_session: bool = True, announce: bool = True) -> None:
+                 owns_session: bool = True, announce: bool = True,
+                 publishers: Mapping[str, Iterable[str]] | None = None) -> None:
         _check_identity(service, instance, site, role)
+        self.publishers = _publishers(publishers)
         if heartbeat_period_s is not None and not (math.isfinite(heartbeat_period_s)
                                                    and heartbeat_period_s >= 0):
             raise ValueError(f"heartbeat_period_s must be >= 0 (0 or None: no heartbeat), "
@@ -531,6 +536,14 @@ class Bus:
                 except SchemaError as e:
                     self._drop("decode_errors", topic_name, key, "dropped an invalid message", e)
                     return
+                allowed = self.publishers.get(topic_name) if self.publishers else None
+                if allowed is not None and not any(fnmatch.fnmatchcase(msg.source, pattern)
+                                                   for pattern in allowed):
+                    self._drop("unauthorised", topic_name, key, "dropped a message",
+                               PermissionError(f"{msg.source or 'no source'} may not publish "
+                                               f"{topic_name} in this deployment (deploy "
+                                               "file: outputs, [publishers])"))
+                    return
                 self._count("received", topic_name)
                 try:
                     callback(msg, key)
@@ -619,6 +632,30 @@ class Bus:
     def __repr__(self) -> str:
         state = "closed" if self._closed else "open"
         return f"Bus({self.source!r}, site={self.site!r}, {state})"
+
+
+def _publishers(given: Mapping[str, Iterable[str]] | None) -> dict[str, tuple[str, ...]]:
+    """Who may publish each topic: given, else $RAMPGUIDE_PUBLISHERS (JSON, set by the
+    supervisor from the deploy file), else nobody is checked ({}). Topics not named are open."""
+    if given is None:
+        raw = os.environ.get(PUBLISHERS_ENV, "")
+        if not raw:
+            return {}
+        try:
+            given = json.loads(raw)
+        except ValueError as e:
+            raise ValueError(f"${PUBLISHERS_ENV} is not JSON: {e}") from None
+        if not isinstance(given, dict):
+            raise ValueError(f"${PUBLISHERS_ENV} must map topic names to lists of sources")
+    out = {}
+    for name, sources in given.items():
+        if name not in topics.TOPICS:
+            raise ValueError(f"publishers: unknown topic {name!r}")
+        if isinstance(sources, str) or not all(isinstance(x, str) for x in sources):
+            raise ValueError(f"publishers: {name} must be a list of 'service/instance' "
+                             "patterns")
+        out[name] = tuple(sources)
+    return out
 
 
 def _check_identity(service: str, instance: str, site: str, role: str) -> None:

@@ -22,6 +22,9 @@ Format
     external_inputs = []         # topics fed from outside the dataflow (e.g. "cam.frame" from
                                  # camera boxes): inputs on them need no producer here
 
+    [publishers]                 # optional: who may publish a topic, as 'service/instance'
+    guidance = ["guidance/a", "guidance/b"]   # patterns (fnmatch); default: below
+
     [supervisor]                 # optional; seconds
     grace_s = 5.0                # between SIGTERM and SIGKILL at shutdown
     backoff_initial_s = 0.5      # delay before the first restart after a failure
@@ -65,6 +68,15 @@ namespace it joins), RAMPGUIDE_PROCESS and, unless the file sets it, PYTHONUNBUF
 log file is current when it crashes) in its environment. Two deployments on one host never hear
 each other; the same deployment is not started twice (rampguide/supervisor.py).
 
+Who may publish what: a process publishes as `<name>/<instance>` (its name is its service's bus
+name), and the subscribers of a deployment take a topic only from the processes whose outputs
+name it (`<name>/*`; on `control` also the operator's tools, `operator/*`), or from the sources
+the `[publishers]` table lists for it; a topic in external_inputs is open unless the table names
+it. The supervisor hands the list to its children (RAMPGUIDE_PUBLISHERS, rampguide/bus.py),
+whose buses drop and count (`unauthorised`) a message from any other source. A source is what
+the publisher's bus says it is: this stops a stray or misconfigured instance on the bus, not one
+that lies about its name (for that, Zenoh's own authentication: docs/LIVE.md, *Security*).
+
 Errors name the file, the process and the key. `load` rejects what can be seen in one key alone
 (bad TOML, unknown keys, wrong types and values) and reports every such problem at once;
 `validate` checks the relations (unique names, topics, producers, types, consumers).
@@ -73,6 +85,7 @@ Errors name the file, the process and the key. `load` rejects what can be seen i
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import re
 import shutil
@@ -84,7 +97,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Literal
 
-from rampguide.bus import DEPLOYMENT_ENV, MODES, namespace
+from rampguide.bus import DEPLOYMENT_ENV, MODES, PUBLISHERS_ENV, namespace
 from rampguide.config import ConfigError
 from schemas import messages, topics
 
@@ -113,7 +126,7 @@ NAME_RE = re.compile(r"[a-z][a-z0-9_-]{0,63}")
 NAME_RULE = "a lowercase letter, then up to 63 lowercase letters, digits, '_' or '-'"
 
 _TOP_KEYS = ("site", "deployment", "workdir", "external_inputs", "supervisor", "defaults",
-             "process")
+             "publishers", "process")
 _SUPERVISOR_KEYS = ("grace_s", "backoff_initial_s", "backoff_max_s", "stable_after_s")
 _DEFAULT_KEYS = ("restart", "args", "outputs", "env", "zenoh")
 _PROCESS_KEYS = ("name", "run", "args", "inputs", "outputs", "restart", "env", "zenoh")
@@ -250,6 +263,7 @@ class Dataflow:
     workdir: Path = Path(".")
     external_inputs: tuple[str, ...] = ()
     supervisor: SupervisorOptions = SupervisorOptions()
+    publishers_table: Mapping[str, tuple[str, ...]] = dataclasses.field(default_factory=dict)
     file: str = "<dataflow>"
     text: str = ""
 
@@ -264,7 +278,24 @@ class Dataflow:
         return p.command(self.site, deployment=self.deployment)
 
     def environment(self, p: Process) -> dict[str, str]:
-        return p.environment(self.site, deployment=self.deployment)
+        env = p.environment(self.site, deployment=self.deployment)
+        env[PUBLISHERS_ENV] = json.dumps(self.publishers(), sort_keys=True)
+        return env
+
+    def publishers(self) -> dict[str, list[str]]:
+        """Who may publish each topic (the module docstring): topic -> source patterns."""
+        out: dict[str, set[str]] = {}
+        for p in self.processes:
+            for e in p.outputs:
+                if not e.is_selector and e.name in topics.TOPICS:
+                    out.setdefault(e.name, set()).add(f"{p.name}/*")
+        if "control" in out:
+            out["control"].add("operator/*")
+        for name in self.external_inputs:
+            out.pop(name, None)
+        result = {k: sorted(v) for k, v in out.items()}
+        result.update({k: list(v) for k, v in self.publishers_table.items()})
+        return result
 
     def process(self, name: str) -> Process:
         for p in self.processes:
@@ -467,6 +498,25 @@ class _Reader:
                 workdir = (self.base_dir / w).resolve()
         external = self.strings(top.get("external_inputs", []), None, "external_inputs") or ()
 
+        publishers: dict[str, tuple[str, ...]] = {}
+        pub_raw = top.get("publishers", {})
+        if not isinstance(pub_raw, dict):
+            self.error(None, "publishers", "must be a table: topic = [\"service/instance\", ...]")
+            pub_raw = {}
+        for name, value in pub_raw.items():
+            if name not in topics.TOPICS:
+                self.error(None, f"publishers.{name}", f"unknown topic {name!r}; known: "
+                           f"{', '.join(sorted(topics.TOPICS))}")
+                continue
+            sources = self.strings(value, None, f"publishers.{name}")
+            if sources is None:
+                continue
+            bad = [x for x in sources if x.count("/") != 1 or not all(x.split("/"))]
+            if bad:
+                self.error(None, f"publishers.{name}", f"{bad[0]!r} is not 'service/instance' "
+                           "(a pattern: 'guidance/*')")
+                continue
+            publishers[name] = sources
         sup = self.table(top.get("supervisor", {}), _SUPERVISOR_KEYS, None, "supervisor")
         sup_values = {k: self.seconds(v, f"supervisor.{k}") for k, v in sup.items()}
         options = SupervisorOptions(**{k: v for k, v in sup_values.items() if v is not None})
@@ -498,7 +548,7 @@ class _Reader:
         if site is None or self.problems:
             return None
         return Dataflow(site=site, processes=tuple(processes), deployment=deployment,
-                        workdir=workdir,
+                        publishers_table=publishers, workdir=workdir,
                         external_inputs=external, supervisor=options, file=self.file, text=text)
 
     def process(self, index: int, table: dict[str, Any], d_restart: str,

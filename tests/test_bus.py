@@ -505,3 +505,40 @@ def test_the_deployment_comes_from_the_option_or_the_environment(monkeypatch):
         zenoh_config({"deployment": "a/b"})
     args = busmod.add_zenoh_args(argparse.ArgumentParser()).parse_args(["--deployment", "x"])
     assert busmod.deployment_of(zenoh_config(args)) == "x"
+
+
+def test_only_the_named_publishers_of_a_topic_are_heard():
+    """A bus given who may publish a topic drops (and counts) a message from anyone else; a
+    topic it does not name stays open."""
+    pa, pb = free_port(), free_port()
+    rx = Bus(zenoh.open(loopback_config(pa)), "rsu_gateway", "1", SITE,
+             heartbeat_period_s=None, publishers={"guidance": ["guidance/*"]})
+    good = Bus.open(loopback_config(free_port(), [pa]), "guidance", "a", SITE,
+                    heartbeat_period_s=None)
+    evil = Bus.open(loopback_config(pb, [pa]), "intruder", "x", SITE, heartbeat_period_s=None)
+    try:
+        inbox, clocks = Inbox(), Inbox()
+        rx.subscribe("guidance", inbox)
+        rx.subscribe("sim.clock", clocks)
+        g = m.Guidance(site=SITE, cycle=1, target_id=None, advice=[], inputs_stale=False)
+        until_received(good, inbox, "guidance", g)
+        until_received(evil, clocks, "sim.clock", clock())  # not named: open
+        for _ in range(3):
+            evil.publish("guidance", g)
+        wait_for(lambda: rx.counters.get("unauthorised.guidance", 0) >= 3,
+                 what="the intruder's guidance to be dropped")
+        assert {msg.source for msg, _ in inbox.snapshot()} == {"guidance/a"}
+    finally:
+        for b in (rx, good, evil):
+            b.close()
+
+
+def test_publishers_from_the_environment_and_bad_lists(monkeypatch):
+    monkeypatch.setenv(busmod.PUBLISHERS_ENV, json.dumps({"guidance": ["guidance/*"]}))
+    assert busmod._publishers(None) == {"guidance": ("guidance/*",)}
+    monkeypatch.delenv(busmod.PUBLISHERS_ENV)
+    assert busmod._publishers(None) == {}
+    with pytest.raises(ValueError, match="unknown topic 'guidnce'"):
+        busmod._publishers({"guidnce": ["guidance/*"]})
+    with pytest.raises(ValueError, match="list of 'service/instance'"):
+        busmod._publishers({"guidance": "guidance/*"})

@@ -4,12 +4,14 @@ file, the process and the key, so that whoever edits a deploy file on site can f
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 from pathlib import Path
 
 import pytest
 
 from rampguide import dataflow as dfmod
+from rampguide.bus import PUBLISHERS_ENV
 from rampguide.supervisor import main_validate
 from schemas import topics
 
@@ -113,7 +115,15 @@ BROKEN = {
     "unknown top-level key": (
         'sight = "t2"\n' + BASE,
         ["flow.toml: error: key 'sight': unknown key 'sight'; allowed keys: site, deployment, "
-         "workdir, external_inputs, supervisor, defaults, process"]),
+         "workdir, external_inputs, supervisor, defaults, publishers, process"]),
+    "publishers of an unknown topic": (
+        'site = "t1"\n[publishers]\nguidnce = ["guidance/*"]\n'
+        + BASE.replace('site = "t1"\n', ""),
+        ["key 'publishers.guidnce': unknown topic 'guidnce'"]),
+    "publisher that is not service/instance": (
+        'site = "t1"\n[publishers]\nguidance = ["guidance"]\n'
+        + BASE.replace('site = "t1"\n', ""),
+        ["key 'publishers.guidance': 'guidance' is not 'service/instance'"]),
     "deployment that is not a key chunk": (
         'deployment = "a/b"\n' + BASE,
         ["flow.toml: error: key 'deployment': = 'a/b' must not contain '/' (it becomes a key "
@@ -278,6 +288,23 @@ def test_the_deployment_is_the_files_name_unless_it_names_one(tmp_path):
     assert named.with_deployment("demo-7").deployment == "demo-7"
     with pytest.raises(ValueError, match="must not contain"):
         named.with_deployment("a*b")
+
+
+def test_who_may_publish_comes_from_the_outputs_and_the_publishers_table(tmp_path):
+    flow = dfmod.load(write(tmp_path, BASE))
+    assert flow.publishers() == {"trajectories": ["producer/*"]}
+    assert json.loads(flow.environment(flow.processes[1])[PUBLISHERS_ENV]) == \
+        {"trajectories": ["producer/*"]}
+    text = ('site = "t1"\nexternal_inputs = ["trajectories"]\n'
+            '[publishers]\nguidance = ["guidance/a", "guidance/b"]\n'
+            + BASE.replace('site = "t1"\n', ""))
+    named = dfmod.load(write(tmp_path, text))
+    # an external input is open; the table names who else may publish
+    assert named.publishers() == {"guidance": ["guidance/a", "guidance/b"]}
+    real = dfmod.load(ROOT / "deploy" / "dataflow.toml")
+    pubs = real.publishers()
+    assert pubs["guidance"] == ["guidance/a", "guidance/b"] and pubs["trajectories"] == ["twin/*"]
+    assert "operator/*" in pubs["control"]
 
 
 def test_check_modules_names_the_process_whose_module_is_missing(tmp_path):

@@ -229,3 +229,49 @@ def test_two_deployments_on_one_bus_each_keep_to_their_own(tmp_path):
         assert len(traj) > 100, name
         for key, seqs in per_key.items():  # one producer per key and source: never two twins'
             assert seqs == sorted(set(seqs)), f"{name}: {key} holds two sequences"
+
+
+def test_an_instance_the_deploy_file_does_not_name_is_not_heard(tmp_path):
+    """Under the supervisor, 'guidance/evil' sends the next cycle before the primary does,
+    every cycle, consistent with its time (what would make the primary step down and move the
+    gateway's cycle past the real one): the deployment's subscribers drop it (counted) and the
+    loop gives its solo run."""
+    hub = free_port()
+    flow_path = _short_flow(tmp_path, hub)
+    deployment = tomllib.loads(flow_path.read_text())["deployment"]
+    site = config.load().site.name
+    cycle_ns = int(config.load().params["guidance.cycle_s"] * 1e9)
+    watcher = busmod.Bus.open(busmod.loopback_config(hub, mode="router", deployment=deployment),
+                              "test", "watch", site, heartbeat_period_s=None, announce=False)
+    evil = busmod.Bus.open(busmod.loopback_config(None, [hub], deployment=deployment),
+                           "guidance", "evil", site, heartbeat_period_s=None, announce=False)
+    beats: dict[str, dict[str, int]] = {}
+    watcher.subscribe("health", lambda m, _k: beats.__setitem__(m.service, m.counters),
+                      service=None, instance=None)
+    forged = []
+
+    def forge(g: Guidance, _k: str) -> None:
+        if g.source == "guidance/a" and not g.inputs_stale:
+            nxt = g.cycle + 1
+            forged.append(evil.publish("guidance", Guidance(
+                t_ns=nxt * cycle_ns, site=site, cycle=nxt, target_id=None, advice=[],
+                inputs_stale=False)))
+
+    watcher.subscribe("guidance", forge)
+    sup = _supervise(flow_path)
+    try:
+        assert wait_for((tmp_path / "twin.json").exists, 180), "the twin did not finish"
+        assert wait_for(lambda: beats.get("guidance", {}).get("unauthorised.guidance", 0) > 10
+                        and beats.get("rsu_gateway", {}).get("unauthorised.guidance", 0) > 10,
+                        10), beats
+    finally:
+        out = _stop(sup)
+        evil.close()
+        watcher.close()
+    assert sup.returncode == 0, out
+    import json
+
+    res = json.loads((tmp_path / "twin.json").read_text())
+    solo = run_arm(config.load(overrides=SHORT), 1, True)
+    assert len(forged) > 50
+    assert res["missed_cycles"] == 0 and res["fuel_g"] == pytest.approx(solo.fuel_g, rel=1e-9)
