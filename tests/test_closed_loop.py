@@ -189,3 +189,72 @@ def test_guidance_says_it_is_unhealthy_and_why_while_it_drops_all_its_input():
             assert wait_for(lambda: beats[-1].healthy and beats[-1].reason == "", 5)
     finally:
         bus.close()
+
+
+def test_hostile_payloads_on_every_key_and_a_flood_leave_the_loop_as_it_was():
+    """Mid-run, on every registered key: random bytes, wrong-shape msgpack, 100 000-deep
+    nesting, a 10 MB payload, NaN and infinity where numbers go, negative ids; then a second of
+    garbage at full speed on the services' inputs. Every service keeps serving (each counts what
+    it dropped) and the loop gives the run it gives without them."""
+    import os
+    import time
+
+    import msgpack
+    import zenoh
+
+    from schemas import topics
+    from schemas.messages import Heartbeat
+
+    hub = free_port()
+    sets = [a for s in SHORT for a in ("--set", s)]
+    site = config.load().site.name
+    bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "twin", "test", site,
+                          heartbeat_period_s=None)
+    beats: dict[str, Heartbeat] = {}
+    bus.subscribe("health", lambda m, _k: beats.__setitem__(m.service, m), service=None,
+                  instance=None)
+    keys = [topics.key(t.name, **{f: (site if f == "site" else "x") for f in t.fields})
+            for t in topics.TOPICS.values()]
+    payloads = [os.urandom(64), msgpack.packb([1, 2, 3]), b"\x91" * 100_000 + b"\xc0",
+                b"\x00" * 10_000_000,
+                msgpack.packb({"t_ns": 1, "sim_time_s": float("nan"), "real_time_factor": 1.0}),
+                msgpack.packb({"t_ns": 1, "sim_time_s": float("inf"), "real_time_factor": 1.0}),
+                msgpack.packb({"t_ns": -1, "seq": -5, "cycle": -1, "site": site})]
+    flood_keys = [topics.key("trajectories", site=site), topics.key("guidance", site=site)]
+    flooded = [0]
+    try:
+        with processes(service("services.guidance.main", hub, *sets),
+                       service("services.rsu_gateway.main", hub, *sets)):
+            assert wait_for(lambda: {("guidance", "a"), ("rsu_gateway", "1")}
+                            <= set(bus.alive(timeout_s=0.3)), 20)
+            cfg = config.load(overrides=SHORT)
+
+            def attack(sim) -> None:
+                if sim.k == 150:
+                    for k in keys:
+                        for p in payloads:
+                            bus.session.put(k, zenoh.ZBytes(p))
+                if sim.k == 300:
+                    end = time.monotonic() + 1.0
+                    junk = zenoh.ZBytes(os.urandom(200))
+                    while time.monotonic() < end:
+                        for k in flood_keys:
+                            bus.session.put(k, junk)
+                            flooded[0] += 1
+
+            res = run_twin(cfg, 3, bus, lockstep=True, wait_s=3.0, on_cycle=attack)
+            assert wait_for(lambda: beats.get("guidance") is not None
+                            and beats["guidance"].counters.get("decode_errors", 0)
+                            >= 2 * len(payloads) + 1000
+                            and beats.get("rsu_gateway") is not None
+                            and beats["rsu_gateway"].counters.get("decode_errors", 0)
+                            >= len(payloads) + 500, 15), \
+                {k: b.counters.get("decode_errors") for k, b in beats.items()}
+            assert wait_for(lambda: {("guidance", "a"), ("rsu_gateway", "1")}
+                            <= set(bus.alive(timeout_s=0.3)), 5)
+    finally:
+        bus.close()
+    assert flooded[0] > 2000
+    ref = run_arm(cfg, 3, True)
+    assert res["missed_cycles"] == 0
+    assert res["fuel_g"] == pytest.approx(ref.fuel_g, rel=1e-9)

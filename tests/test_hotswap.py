@@ -23,10 +23,12 @@ SITE = config.load().site
 class Feeder:
     """Publishes a small scene every cycle and records every Guidance (cycle -> sources)."""
 
-    def __init__(self, hub: int) -> None:
+    def __init__(self, hub: int, deployment: str = "") -> None:
         # The hub routes (router mode): delivery between the services does not depend on their
         # gossip mesh forming, which under heavy load can take longer than a test waits.
-        self.bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "twin", "feeder",
+        self.bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router",
+                                                          deployment=deployment),
+                                   "twin", "feeder",
                                    SITE.name,
                                    heartbeat_period_s=None)
         self.seen: dict[int, list[tuple[str, float]]] = {}
@@ -161,3 +163,45 @@ def test_operator_swap_command_hands_over_to_the_standby(hub):
     first_b = min(c for c, s in cycles.items() if s == ["guidance/b"])
     assert not [c for c in range(min(cycles), max(cycles) + 1) if c not in cycles]
     assert all(s == ["guidance/a"] for c, s in cycles.items() if c < first_b)
+
+
+def test_kill_9_of_the_only_instance_is_restarted_by_the_supervisor(tmp_path):
+    """No standby: the supervisor restarts a killed guidance and advice is back within
+    seconds (backoff 0.5 s, then the process's start-up), with no cycle advised twice."""
+    import os
+
+    from rampguide import dataflow as dfmod
+    from rampguide.supervisor import Supervisor
+
+    port = free_port()
+    feeder = Feeder(port, deployment="flow")  # the deployment of flow.toml
+    feeder.thread.start()
+    flow_path = tmp_path / "flow.toml"
+    flow_path.write_text(
+        f'site = "{SITE.name}"\nworkdir = "{config.ROOT}"\nexternal_inputs = ["trajectories"]\n'
+        f'[defaults.zenoh]\nconnect = ["tcp/127.0.0.1:{port}"]\n'
+        f'listen = ["tcp/127.0.0.1:{free_port()}"]\n'
+        '[[process]]\nname = "guidance"\nrun = ["{python}", "-m", "services.guidance.main"]\n'
+        f'args = {SETS!r}\n'.replace("'", '"')
+        + 'inputs = ["trajectories", "guidance", "control"]\noutputs = ["guidance", "control"]\n')
+    flow = dfmod.load(flow_path)
+    sup = Supervisor(flow, tmp_path / "logs", backoff_initial_s=0.5, grace_s=2.0)
+    runner = threading.Thread(target=sup.run, daemon=True)
+    runner.start()
+    try:
+        assert wait_for(lambda: feeder.published_by("a") >= 5, 30)
+        pid = sup.status()[0].pid
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        n = feeder.published_by("a")
+        assert wait_for(lambda: sup.status()[0].restarts >= 1, 10)
+        assert wait_for(lambda: feeder.published_by("a") >= n + 5, 30)
+        with feeder.lock:
+            back = min(t for v in feeder.seen.values() for s, t in v if t > t_kill)
+    finally:
+        sup.stop()
+        runner.join(timeout=30)
+        feeder.close()
+    _no_doubles(feeder.cycles())
+    assert back - t_kill < 6.0

@@ -662,3 +662,50 @@ def test_salvaged_file_lists_in_info_text(tmp_path):
     text = logtools.format_info(info(src))
     assert "UNFINISHED" in text and "salvage" in text
     assert f"read up to byte {len(raw)}" in text and "without a footer" in text
+
+
+def test_a_recorder_killed_mid_run_loses_at_most_its_last_second(tmp_path):
+    """kill -9 of the recorder service while it records 50 msg/s: `log salvage` recovers every
+    message published up to a second before the kill (the flush interval)."""
+    port, rec_port = free_port(), free_port()
+    out = tmp_path / "rec"
+    with Bus.open(loopback_config(port), "sim", "1", SITE, heartbeat_period_s=None) as pub:
+        beats = Inbox()
+        pub.subscribe("health", beats, service="recorder")
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.recorder.main", "--site", SITE, "--out", str(out),
+             "--listen", f"tcp/127.0.0.1:{rec_port}", "--connect", f"tcp/127.0.0.1:{port}"],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        sent: list[tuple[float, int]] = []  # (monotonic time, seq)
+        try:
+            probe = m.SimClock(sim_time_s=0.0, real_time_factor=1.0)
+            wait_for(lambda: beats.snapshot() and beats.snapshot()[-1][0].counters.get(
+                "recorder.written.sim.clock", 0) >= 1, timeout_s=15.0,
+                poke=lambda: pub.publish("sim.clock", probe), what="the recorder")
+            t_end = time.monotonic() + 3.0
+            k = 0
+            while time.monotonic() < t_end:
+                k += 1
+                msg = pub.publish("sim.clock", m.SimClock(sim_time_s=float(k),
+                                                          real_time_factor=1.0))
+                sent.append((time.monotonic(), msg.seq))
+                time.sleep(0.02)
+            proc.send_signal(signal.SIGKILL)
+            t_kill = time.monotonic()
+            proc.communicate(timeout=10.0)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    files = list(out.glob(f"{SITE}-*.mcap"))
+    assert len(files) == 1
+    fixed = tmp_path / "fixed.mcap"
+    salvage(files[0], fixed)
+    with open(fixed, "rb") as fh:
+        got = {msgspec.msgpack.decode(message.data)["seq"]
+               for _s, channel, message in make_reader(fh).iter_messages()
+               if channel.topic == topics.key("sim.clock", site=SITE)}
+    due = [seq for t, seq in sent if t < t_kill - 1.0]
+    assert len(due) > 50
+    missing = sorted(set(due) - got)
+    assert not missing, f"{len(missing)} of {len(due)} lost: {missing[:10]}"
