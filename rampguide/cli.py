@@ -180,7 +180,8 @@ PROGRAMS: dict[str, tuple[str, str]] = {
     "obu": ("services.rsu_gateway.operator", "an OBU client and its driver display "
                                              "(--obu ID --key FILE --rsu HOST:PORT), or the "
                                              "operator's bind OBU VEHICLE / unbind OBU"),
-    "keys": ("services.rsu_gateway.keys", "OBU keys: provision --obu ID --store DIR, show"),
+    "keys": ("services.rsu_gateway.keys", "OBU keys: provision --obu ID --store DIR, show; "
+             "bus: the bus's TLS certificates and access control across hosts"),
     "cameras": ("sim.cameras", "N twin camera sources publishing per-camera tracks"),
     "perception": ("services.perception.main", "one camera's detector and tracker (--source "
                                                "FILE|FOLDER|rtsp://...)"),

@@ -238,9 +238,15 @@ def provision(store_dir: Path, obu_ids: Iterable[str], rsu_id: str = "rsu1",
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["bus"]:  # the bus's certificates across hosts: rampguide/bustls.py
+        from rampguide import bustls
+
+        return bustls.main(argv[1:])
     ap = argparse.ArgumentParser(prog="rampguide keys",
                                  description="OBU keys of the RSU radio (also: python -m "
-                                             "services.rsu_gateway.keys)")
+                                             "services.rsu_gateway.keys); `keys bus`: the "
+                                             "bus's TLS certificates and access control")
     sub = ap.add_subparsers(dest="command", required=True)
     prov = sub.add_parser("provision", help="generate keys for OBUs")
     prov.add_argument("--obu", action="append", required=True, metavar="ID",
