@@ -70,6 +70,9 @@ Finite = Annotated[float, msgspec.Meta(ge=-_FMAX, le=_FMAX)]
 NonNegative = Annotated[float, msgspec.Meta(ge=0.0, le=_FMAX)]
 Unit = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
 Count = Annotated[int, msgspec.Meta(ge=0)]
+# Times, ns since the Unix epoch, and cycle numbers fit a signed 64-bit integer (times reach 2^63
+# in 2262); msgpack would carry up to 2^64 - 1, which no clock here can mean.
+Nanos = Annotated[int, msgspec.Meta(ge=0, le=2 ** 63 - 1)]
 Name = Annotated[str, msgspec.Meta(min_length=1)]
 Pixels = Annotated[int, msgspec.Meta(ge=1)]
 
@@ -103,7 +106,7 @@ class Message(Item, kw_only=True, frozen=True):
     replay: true when the message is re-published from a recording rather than live.
     """
 
-    t_ns: Count = 0
+    t_ns: Nanos = 0
     seq: Count = 0
     source: str = ""
     schema_version: Annotated[int, msgspec.Meta(ge=1)] = SCHEMA_VERSION
@@ -232,7 +235,7 @@ class AdviceMsg(Item, kw_only=True, frozen=True):
     gap_m: Finite | None  # negative: the virtual vehicle overlaps its leader
     state: Name
     reason: str
-    valid_until_ns: Count
+    valid_until_ns: Nanos
     valid: bool = True
 
 
@@ -241,7 +244,7 @@ class Guidance(Message, kw_only=True, frozen=True):
     older than allowed, so the gateway can hold advice back instead of sending it."""
 
     site: Name
-    cycle: Count
+    cycle: Nanos
     target_id: str | None
     advice: list[AdviceMsg]
     inputs_stale: bool
@@ -262,7 +265,7 @@ class ObuInstruction(Message, kw_only=True, frozen=True):
     speed_mps: NonNegative
     accel_mps2: Finite
     reason: str
-    valid_until_ns: Count
+    valid_until_ns: Nanos
     withdraw: bool = False
     radio: str = ""
 
@@ -314,7 +317,7 @@ class Control(Message, kw_only=True, frozen=True):
     command: Literal["swap", "handover", "bind", "unbind", "binding"]
     from_instance: str = ""
     to_instance: str = ""
-    at_cycle: Count = 0
+    at_cycle: Nanos = 0
     obu_id: str = ""
     vehicle_id: str = ""
     ok: bool = True

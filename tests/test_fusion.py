@@ -408,3 +408,35 @@ def test_vehicles_bound_to_an_obu_are_published_equipped():
     finally:
         svc.close()
         hub.close()
+
+
+def test_one_camera_frame_from_the_future_does_not_stop_the_trajectories():
+    """A schema-valid cam.tracks from 2100 is dropped and counted (the input's TimeGate): the
+    next real frames are fused and published at their own times, as if it had not come."""
+    from services.denoise import main as den
+
+    port = free_port()
+    cfg = config.load()
+    hub = busmod.Bus.open(busmod.loopback_config(port, mode="router"), "test", "hub",
+                          cfg.site.name, heartbeat_period_s=None)
+    got: list[Trajectories] = []
+    hub.subscribe("trajectories", lambda m, _k: got.append(m))
+    svc = den.DenoiseService(cfg, hub)
+    year_2100 = 4_102_444_800 * 1_000_000_000
+    try:
+        svc.on_tracks(CameraTracks(t_ns=_ns(0.0), camera_id="a", frame_index=0,
+                                   tracks=[_trk(1, 300.0)]), "")
+        assert svc.tick()
+        svc.on_tracks(CameraTracks(t_ns=year_2100, camera_id="a", frame_index=1,
+                                   tracks=[_trk(1, 302.0)]), "")
+        assert svc.future == 1 and not svc.tick()
+        svc.on_tracks(CameraTracks(t_ns=_ns(0.1), camera_id="a", frame_index=2,
+                                   tracks=[_trk(1, 302.0)]), "")
+        assert svc.tick()
+        deadline = time.monotonic() + 5.0
+        while len(got) < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert [m.t_ns for m in got] == [_ns(0.0), _ns(0.1)]
+    finally:
+        svc.close()
+        hub.close()

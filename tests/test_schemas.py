@@ -177,6 +177,9 @@ BAD = [
     ("unknown role", m.Heartbeat, ["role"], "boss"),
     ("counter not int", m.Heartbeat, ["counters", "published"], "ten"),
     ("negative t_ns", m.SimClock, ["t_ns"], -5),
+    ("t_ns beyond 2^63 - 1", m.Trajectories, ["t_ns"], 2 ** 64 - 1),
+    ("cycle beyond 2^63 - 1", m.Guidance, ["cycle"], 2 ** 63),
+    ("validity beyond 2^63 - 1", m.ObuInstruction, ["valid_until_ns"], 2 ** 63),
     ("schema_version 0", m.SimClock, ["schema_version"], 0),
     ("list is not a list", m.Guidance, ["advice"], {"vehicle_id": "x"}),
 ]

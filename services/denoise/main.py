@@ -28,6 +28,7 @@ import time
 
 from rampguide import bus as busmod
 from rampguide import config, service
+from rampguide.timegate import FUTURE, TimeGate
 from schemas.messages import CameraTracks, ObuBindings
 from services.denoise.fusion import Fusion
 from services.guidance.core import Geometry
@@ -49,9 +50,16 @@ class DenoiseService:
         self.lock = threading.Lock()
         self.newest_ns = 0
         self.published_ns = 0
+        # One TimeGate per camera (rampguide/timegate.py): a frame from the future is dropped
+        # and counted, so newest_ns, and with it every later publication, cannot be poisoned.
+        self.gates: dict[str, TimeGate] = {}
+        self.params = p
+        self.future = 0
+        self._future_logged = 0.0
         self.last_input_mono: float | None = None
         self.equipped: frozenset[str] = frozenset()
         self.bindings_mono: float | None = None
+        bus.add_counters(lambda: {"denoise.future": self.future})
         self.subs = [bus.subscribe("cam.tracks", self.on_tracks, camera=None),
                      bus.subscribe("obu.bindings", self.on_bindings)]
 
@@ -60,8 +68,21 @@ class DenoiseService:
             self.equipped = frozenset(b.vehicle_id for b in msg.bindings)
             self.bindings_mono = time.monotonic()
 
-    def on_tracks(self, msg: CameraTracks, _key: str) -> None:
+    def on_tracks(self, msg: CameraTracks, key: str) -> None:
         with self.lock:
+            gate = self.gates.get(msg.camera_id)
+            if gate is None:
+                gate = self.gates[msg.camera_id] = TimeGate.from_config(self.params)
+            if gate.judge(msg.t_ns, source=msg.source, seq=msg.seq,
+                          now_ns=time.time_ns()) == FUTURE:
+                self.future += 1
+                now = time.monotonic()
+                if now - self._future_logged > busmod.LOG_INTERVAL_S:
+                    self._future_logged = now
+                    log.warning("dropped cam.tracks on %s from %s: t_ns %d is beyond the input "
+                                "bound (%d dropped so far)", key or "?", msg.source or "?",
+                                msg.t_ns, self.future)
+                return
             self.fusion.on_tracks(msg)
             self.newest_ns = max(self.newest_ns, msg.t_ns)
             self.last_input_mono = time.monotonic()
