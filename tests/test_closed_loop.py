@@ -3,6 +3,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import pytest
 
 from rampguide import bus as busmod
@@ -14,19 +17,36 @@ from tests.procs import free_port, processes, service, wait_for
 pytestmark = pytest.mark.sumo
 
 SHORT = ["sim.warmup_s=30", "sim.window_s=60", "sim.drain_max_s=200", "sim.ramp_vph=500"]
+SETS = [a for s in SHORT for a in ("--set", s)]
+
+
+def _twin_bus_with_heartbeats(hub: int) -> tuple[busmod.Bus, dict]:
+    """The test's twin bus as the hub (a router), and the newest heartbeat of each service."""
+    bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "twin", "test",
+                          config.load().site.name, heartbeat_period_s=None)
+    beats: dict = {}
+    bus.subscribe("health", lambda m, _k: beats.__setitem__(m.service, m), service=None,
+                  instance=None)
+    return bus, beats
+
+
+@contextmanager
+def loop_services(hub: int, bus: busmod.Bus) -> Iterator[config.Config]:
+    """Guidance and the RSU gateway as processes on the hub, on the short run, once both are
+    alive (seen from bus); yields the short run's configuration."""
+    with processes(service("services.guidance.main", hub, *SETS),
+                   service("services.rsu_gateway.main", hub, *SETS)):
+        assert wait_for(lambda: {("guidance", "a"), ("rsu_gateway", "1")}
+                        <= set(bus.alive(timeout_s=0.3)), 20), "services did not come up"
+        yield config.load(overrides=SHORT)
 
 
 def test_closed_loop_over_the_bus_equals_the_in_process_evaluation():
     hub = free_port()
-    sets = [a for s in SHORT for a in ("--set", s)]
     bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "twin", "test",
                           config.load().site.name, heartbeat_period_s=None)
     try:
-        with processes(service("services.guidance.main", hub, *sets),
-                       service("services.rsu_gateway.main", hub, *sets)):
-            assert wait_for(lambda: {("guidance", "a"), ("rsu_gateway", "1")}
-                            <= set(bus.alive(timeout_s=0.3)), 20), "services did not come up"
-            cfg = config.load(overrides=SHORT)
+        with loop_services(hub, bus) as cfg:
             res = run_twin(cfg, 3, bus, lockstep=True, wait_s=3.0)
     finally:
         bus.close()
@@ -46,26 +66,17 @@ def test_services_count_and_drop_malformed_messages_and_keep_serving():
     import zenoh
 
     from schemas import topics
-    from schemas.messages import Heartbeat, SimClock, encode
+    from schemas.messages import SimClock, encode
 
     hub = free_port()
-    sets = [a for s in SHORT for a in ("--set", s)]
     site = config.load().site.name
-    bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "twin", "test", site,
-                          heartbeat_period_s=None)
-    beats: dict[str, Heartbeat] = {}
-    bus.subscribe("health", lambda m, _k: beats.__setitem__(m.service, m), service=None,
-                  instance=None)
+    bus, beats = _twin_bus_with_heartbeats(hub)
     bad_payloads = [b"\xff\x00garbage", encode(SimClock(sim_time_s=1.0, real_time_factor=1.0)),
                     b"\x81\xa4site", b""]
     keys = [topics.key("trajectories", site=site), topics.key("guidance", site=site),
             topics.key("control", site=site, service="guidance")]
     try:
-        with processes(service("services.guidance.main", hub, *sets),
-                       service("services.rsu_gateway.main", hub, *sets)):
-            assert wait_for(lambda: {("guidance", "a"), ("rsu_gateway", "1")}
-                            <= set(bus.alive(timeout_s=0.3)), 20)
-            cfg = config.load(overrides=SHORT)
+        with loop_services(hub, bus) as cfg:
 
             def poison(sim) -> None:
                 # While the loop runs (every subscription is then in place): garbage on every
@@ -102,7 +113,6 @@ def test_a_message_from_the_future_and_forged_cycles_leave_the_loop_as_it_was():
     from schemas.messages import AdviceMsg, Guidance, Heartbeat, Trajectories
 
     hub = free_port()
-    sets = [a for s in SHORT for a in ("--set", s)]
     site = config.load().site.name
     bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "twin", "test", site,
                           heartbeat_period_s=None)
@@ -115,11 +125,7 @@ def test_a_message_from_the_future_and_forged_cycles_leave_the_loop_as_it_was():
     advice = [AdviceMsg(vehicle_id="r.1", accel_mps2=-2.0, speed_mps=0.0, leader_id=None,
                         gap_m=None, state="slot", reason="forged", valid_until_ns=year_2100)]
     try:
-        with processes(service("services.guidance.main", hub, *sets),
-                       service("services.rsu_gateway.main", hub, *sets)):
-            assert wait_for(lambda: {("guidance", "a"), ("rsu_gateway", "1")}
-                            <= set(bus.alive(timeout_s=0.3)), 20)
-            cfg = config.load(overrides=SHORT)
+        with loop_services(hub, bus) as cfg:
 
             def attack(sim) -> None:
                 if sim.k == 200:
@@ -203,16 +209,10 @@ def test_hostile_payloads_on_every_key_and_a_flood_leave_the_loop_as_it_was():
     import zenoh
 
     from schemas import topics
-    from schemas.messages import Heartbeat
 
     hub = free_port()
-    sets = [a for s in SHORT for a in ("--set", s)]
     site = config.load().site.name
-    bus = busmod.Bus.open(busmod.loopback_config(hub, mode="router"), "twin", "test", site,
-                          heartbeat_period_s=None)
-    beats: dict[str, Heartbeat] = {}
-    bus.subscribe("health", lambda m, _k: beats.__setitem__(m.service, m), service=None,
-                  instance=None)
+    bus, beats = _twin_bus_with_heartbeats(hub)
     keys = [topics.key(t.name, **{f: (site if f == "site" else "x") for f in t.fields})
             for t in topics.TOPICS.values()]
     payloads = [os.urandom(64), msgpack.packb([1, 2, 3]), b"\x91" * 100_000 + b"\xc0",
@@ -223,11 +223,7 @@ def test_hostile_payloads_on_every_key_and_a_flood_leave_the_loop_as_it_was():
     flood_keys = [topics.key("trajectories", site=site), topics.key("guidance", site=site)]
     flooded = [0]
     try:
-        with processes(service("services.guidance.main", hub, *sets),
-                       service("services.rsu_gateway.main", hub, *sets)):
-            assert wait_for(lambda: {("guidance", "a"), ("rsu_gateway", "1")}
-                            <= set(bus.alive(timeout_s=0.3)), 20)
-            cfg = config.load(overrides=SHORT)
+        with loop_services(hub, bus) as cfg:
 
             def attack(sim) -> None:
                 if sim.k == 150:

@@ -8,6 +8,8 @@ import math
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -365,20 +367,32 @@ def test_three_cameras_fused_over_the_bus_match_the_ground_truth(tmp_path):
     assert "denoise 1 stopped" in den_log
 
 
+@contextmanager
+def _denoise_on_a_hub() -> Iterator[tuple[object, busmod.Bus, list[Trajectories]]]:
+    """The denoise service's logic on one router session (Zenoh delivers to its own
+    subscribers), with every trajectories message it publishes collected."""
+    from services.denoise import main as den
+
+    cfg = config.load()
+    hub = busmod.Bus.open(busmod.loopback_config(free_port(), mode="router"), "test", "hub",
+                          cfg.site.name, heartbeat_period_s=None)
+    got: list[Trajectories] = []
+    hub.subscribe("trajectories", lambda m, _k: got.append(m))
+    svc = den.DenoiseService(cfg, hub)
+    try:
+        yield svc, hub, got
+    finally:
+        svc.close()
+        hub.close()
+
+
 def test_vehicles_bound_to_an_obu_are_published_equipped():
     # the RSU gateway's bindings (obu.bindings) reach the denoise service over the bus and mark
     # exactly the bound vehicles equipped, until they are no longer confirmed
     from schemas.messages import ObuBinding, ObuBindings
     from services.denoise import main as den
 
-    port = free_port()
-    cfg = config.load()
-    hub = busmod.Bus.open(busmod.loopback_config(port, mode="router"), "test", "hub",
-                          cfg.site.name, heartbeat_period_s=None)
-    got: list[Trajectories] = []
-    hub.subscribe("trajectories", lambda m, _k: got.append(m))
-    svc = den.DenoiseService(cfg, hub)  # one session: Zenoh delivers to its own subscribers
-    try:
+    with _denoise_on_a_hub() as (svc, hub, got):
         for k in range(3):
             svc.on_tracks(CameraTracks(t_ns=_ns(0.1 * k), camera_id="a", frame_index=k,
                                        tracks=[_trk(1, 300.0 + 2.0 * k), _trk(2, 340.0 + 2.0 * k,
@@ -405,31 +419,20 @@ def test_vehicles_bound_to_an_obu_are_published_equipped():
         while len(got) == n and time.monotonic() < deadline:
             time.sleep(0.02)
         assert not any(t.equipped for t in got[-1].trajectories)
-    finally:
-        svc.close()
-        hub.close()
 
 
 def test_one_camera_frame_from_the_future_does_not_stop_the_trajectories():
     """A schema-valid cam.tracks from 2100 is dropped and counted (the input's TimeGate): the
     next real frames are fused and published at their own times, as if it had not come."""
-    from services.denoise import main as den
-
-    port = free_port()
-    cfg = config.load()
-    hub = busmod.Bus.open(busmod.loopback_config(port, mode="router"), "test", "hub",
-                          cfg.site.name, heartbeat_period_s=None)
-    got: list[Trajectories] = []
-    hub.subscribe("trajectories", lambda m, _k: got.append(m))
-    svc = den.DenoiseService(cfg, hub)
     year_2100 = 4_102_444_800 * 1_000_000_000
-    try:
+    with _denoise_on_a_hub() as (svc, _hub, got):
         svc.on_tracks(CameraTracks(t_ns=_ns(0.0), camera_id="a", frame_index=0,
                                    tracks=[_trk(1, 300.0)]), "")
         assert svc.tick()
         svc.on_tracks(CameraTracks(t_ns=year_2100, camera_id="a", frame_index=1,
                                    tracks=[_trk(1, 302.0)]), "")
         assert svc.future == 1 and not svc.tick()
+        assert "dropping cam.tracks: the last from" in svc.drop_reason
         svc.on_tracks(CameraTracks(t_ns=_ns(0.1), camera_id="a", frame_index=2,
                                    tracks=[_trk(1, 302.0)]), "")
         assert svc.tick()
@@ -437,6 +440,4 @@ def test_one_camera_frame_from_the_future_does_not_stop_the_trajectories():
         while len(got) < 2 and time.monotonic() < deadline:
             time.sleep(0.02)
         assert [m.t_ns for m in got] == [_ns(0.0), _ns(0.1)]
-    finally:
-        svc.close()
-        hub.close()
+        assert svc.drop_reason == ""

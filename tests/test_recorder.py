@@ -488,17 +488,21 @@ def test_a_negative_or_infinite_drain_is_refused(buses, tmp_path):
             Recorder(rec_bus, writer(tmp_path), drain_s=bad)
 
 
+def _recorder_process(out: Path, port: int, rec_port: int, *extra: str) -> subprocess.Popen:
+    """The recorder service writing SITE to out, listening on rec_port, joined to port."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.recorder.main", "--site", SITE, "--out", str(out),
+         *extra, "--listen", f"tcp/127.0.0.1:{rec_port}", "--connect", f"tcp/127.0.0.1:{port}"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
 def test_the_service_finishes_its_file_on_sigint(tmp_path):
     port, rec_port = free_port(), free_port()
     out = tmp_path / "rec"
     with Bus.open(loopback_config(port), "sim", "1", SITE, heartbeat_period_s=None) as pub:
         beats = Inbox()
         pub.subscribe("health", beats, service="recorder")
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "services.recorder.main", "--site", SITE, "--out", str(out),
-             "--no-fsync", "--listen", f"tcp/127.0.0.1:{rec_port}",
-             "--connect", f"tcp/127.0.0.1:{port}"],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc = _recorder_process(out, port, rec_port, "--no-fsync")
         try:
             def written(topic: str) -> int:
                 got = beats.snapshot()
@@ -672,10 +676,7 @@ def test_a_recorder_killed_mid_run_loses_at_most_its_last_second(tmp_path):
     with Bus.open(loopback_config(port), "sim", "1", SITE, heartbeat_period_s=None) as pub:
         beats = Inbox()
         pub.subscribe("health", beats, service="recorder")
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "services.recorder.main", "--site", SITE, "--out", str(out),
-             "--listen", f"tcp/127.0.0.1:{rec_port}", "--connect", f"tcp/127.0.0.1:{port}"],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc = _recorder_process(out, port, rec_port)
         sent: list[tuple[float, int]] = []  # (monotonic time, seq)
         try:
             probe = m.SimClock(sim_time_s=0.0, real_time_factor=1.0)

@@ -55,6 +55,7 @@ class DenoiseService:
         self.gates: dict[str, TimeGate] = {}
         self.params = p
         self.future = 0
+        self.drop_reason = ""  # why the last frame was dropped ('' once one is taken again)
         self._future_logged = 0.0
         self.last_input_mono: float | None = None
         self.equipped: frozenset[str] = frozenset()
@@ -76,6 +77,9 @@ class DenoiseService:
             if gate.judge(msg.t_ns, source=msg.source, seq=msg.seq,
                           now_ns=time.time_ns()) == FUTURE:
                 self.future += 1
+                self.drop_reason = (f"dropping cam.tracks: the last from {msg.source or '?'} "
+                                    f"(camera {msg.camera_id}) at t_ns {msg.t_ns} is beyond "
+                                    "the input bound")
                 now = time.monotonic()
                 if now - self._future_logged > busmod.LOG_INTERVAL_S:
                     self._future_logged = now
@@ -83,6 +87,7 @@ class DenoiseService:
                                 "bound (%d dropped so far)", key or "?", msg.source or "?",
                                 msg.t_ns, self.future)
                 return
+            self.drop_reason = ""
             self.fusion.on_tracks(msg)
             self.newest_ns = max(self.newest_ns, msg.t_ns)
             self.last_input_mono = time.monotonic()
@@ -145,6 +150,9 @@ def main(argv: list[str] | None = None) -> int:
             svc.tick()
             last = svc.last_input_mono
             bus.healthy = last is None or time.monotonic() - last < svc.lost_after_s
+            if not bus.healthy:
+                bus.unhealthy_reason = svc.drop_reason or (
+                    f"no cam.tracks for {svc.lost_after_s:g} s")
             if time.monotonic() >= next_log:
                 next_log += 10.0
                 now = _counters(svc)
