@@ -141,7 +141,11 @@ def make(d: Path, router_listen: str, identities: Mapping[str, Sequence[str]],
     if not router_listen.startswith("tls/") or ":" not in router_listen:
         raise ValueError(f"--router-listen {router_listen!r}: a TLS endpoint, "
                          "tls/HOST:PORT")
-    host = router_listen[4:].rsplit(":", 1)[0]
+    host = router_listen[4:].rsplit(":", 1)[0].strip("[]")
+    wildcard = host in ("0.0.0.0", "::")
+    if wildcard and not router_hosts:
+        raise ValueError(f"--router-listen {router_listen!r} listens on every interface: give "
+                         "the address clients connect to with --router-host")
     for name, allowed in identities.items():
         why = topics.bad_chunk(name)
         if why or name in ("ca", "router"):
@@ -154,7 +158,8 @@ def make(d: Path, router_listen: str, identities: Mapping[str, Sequence[str]],
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)
     ca_key, ca = _certificate("rampguide bus CA", None, (), ca=True)
-    hosts = list(dict.fromkeys([host, *router_hosts, "localhost"]))
+    hosts = list(dict.fromkeys([*([] if wildcard else [host]), *router_hosts, "localhost",
+                                "127.0.0.1"]))
     out = []
     for name, key, cert in [("ca", ca_key, ca),
                             ("router", *_certificate("router", (ca_key, ca), hosts, ca=False)),
@@ -166,8 +171,8 @@ def make(d: Path, router_listen: str, identities: Mapping[str, Sequence[str]],
                private=False)
         _write(d / f"{name}.key", _key_pem(key), private=True)
         out += [d / f"{name}.pem", d / f"{name}.key"]
-    connect = "tls/" + ("127.0.0.1" if host in ("0.0.0.0", "::") else host) + ":" + \
-        router_listen.rsplit(":", 1)[1]
+    to = router_hosts[0] if wildcard else host
+    connect = f"tls/{'[' + to + ']' if ':' in to else to}:{router_listen.rsplit(':', 1)[1]}"
     _write(d / "router.json5", json.dumps(router, indent=2).encode(), False)
     out.append(d / "router.json5")
     for name in sorted(identities):

@@ -38,6 +38,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import zenoh
+
 from rampguide import bus as busmod
 from rampguide import dataflow as dfmod
 from rampguide.dataflow import Dataflow, DataflowError, Process
@@ -366,7 +368,13 @@ def alive_in(flow: Dataflow, *, attempts: int = 3) -> list[str]:
     ap = argparse.ArgumentParser()
     busmod.add_zenoh_args(ap)
     args = ap.parse_args([*flow.processes[0].zenoh.args(), "--deployment", flow.deployment])
-    session = busmod.open_session(busmod.zenoh_config(args))
+    try:
+        session = busmod.open_session(busmod.zenoh_config(args))
+    except (ValueError, zenoh.ZError) as err:
+        # Nothing to look on yet (a client whose router is not up): the processes retry.
+        log.warning("could not look for deployment '%s' on its bus before starting: %s",
+                    flow.deployment, str(err).split(" at ")[0])
+        return []
     found: set[str] = set()
     try:
         for k in range(attempts):  # the mesh forms over gossip: look again a moment later

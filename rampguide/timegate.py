@@ -7,9 +7,11 @@ poisoned: one message from the future (a wrong clock, a corrupt producer, an att
 accepted, and everything real is "older" until the real stream catches up, perhaps in years.
 
 `TimeGate` accepts a message only where its time is at most `max_step_ns` past the newest
-accepted time (the stream's recent times plus a bounded step: simulation and replay, whose
-times need not be the wall clock's) and, with a wall clock (`now_ns` given), at most
-`ahead_ns` past now. A forward jump beyond the bound is never adopted. What it rejects is
+accepted time plus the local time that has passed since that one was accepted (`mono_ns`, a
+monotonic clock: a stream that paused for a minute may come back a minute on; simulation and
+replay, whose times need not be the wall clock's, step within the bound) and, with a wall clock
+(`now_ns` given), at most `ahead_ns` past now. A forward jump beyond the bound is never
+adopted. What it rejects is
 judged again as a *run*: `resync_after` consecutive rejected messages that agree with each other
 (each at most `max_step_ns` after the one before, from one source with rising seq) re-synchronise
 the gate to them where the producer has restarted (its seq started again) or the stream went
@@ -49,20 +51,26 @@ class TimeGate:
         self.ahead_ns = ahead_ns
         self.resync_after = resync_after
         self.last_ns: int | None = None
+        self._last_mono: int | None = None  # local monotonic time of the last acceptance
         self._last_seq: dict[str, int] = {}
         self._run: _Run | None = None
         self.resyncs = 0
 
     def judge(self, t_ns: int, *, source: str = "", seq: int = 0,
-              now_ns: int | None = None) -> str | None:
+              now_ns: int | None = None, mono_ns: int | None = None) -> str | None:
         """None when t_ns may be used (and it becomes the newest time when it is newer);
-        OLD or FUTURE when it may not. `now_ns`: the wall clock, where the stream keeps it."""
+        OLD or FUTURE when it may not. `now_ns`: the wall clock, where the stream keeps it;
+        `mono_ns`: a local monotonic clock (the bound grows with the time since the last
+        acceptance; None: it does not)."""
         if self.ahead_ns is not None and now_ns is not None and t_ns > now_ns + self.ahead_ns:
             self._run = None  # beyond the wall clock: never part of a run to follow
             return FUTURE
         last = self.last_ns
-        if last is None or last <= t_ns <= last + self.max_step_ns:
-            self._accept(t_ns, source, seq)
+        step = self.max_step_ns
+        if mono_ns is not None and self._last_mono is not None:
+            step += max(0, mono_ns - self._last_mono)
+        if last is None or last <= t_ns <= last + step:
+            self._accept(t_ns, source, seq, mono_ns)
             return None
         verdict = OLD if t_ns < last else FUTURE
         run = self._extend_run(t_ns, source, seq)
@@ -70,13 +78,14 @@ class TimeGate:
         if run.n >= self.resync_after and (verdict == OLD or restarted):
             self.resyncs += 1
             self.last_ns = None
-            self._accept(t_ns, source, seq)
+            self._accept(t_ns, source, seq, mono_ns)
             return None
         return verdict
 
-    def _accept(self, t_ns: int, source: str, seq: int) -> None:
+    def _accept(self, t_ns: int, source: str, seq: int, mono_ns: int | None) -> None:
         if self.last_ns is None or t_ns > self.last_ns:
             self.last_ns = t_ns
+            self._last_mono = mono_ns
         if source:
             self._last_seq[source] = seq
         self._run = None

@@ -99,3 +99,11 @@ def test_private_keys_are_for_their_owner_only(tmp_path):
     assert (d.stat().st_mode & 0o777) == 0o700
     for key in d.glob("*.key"):
         assert (key.stat().st_mode & 0o077) == 0, key
+
+
+def test_a_router_on_every_interface_needs_the_address_clients_connect_to(tmp_path):
+    with pytest.raises(ValueError, match="--router-host"):
+        bustls.make(tmp_path / "a", "tls/0.0.0.0:7447", {"twin": []})
+    bustls.make(tmp_path / "b", "tls/0.0.0.0:7447", {"twin": []}, router_hosts=["10.0.0.5"])
+    client = json.loads((tmp_path / "b" / "twin.json5").read_text())
+    assert client["connect"]["endpoints"] == ["tls/10.0.0.5:7447"]

@@ -155,3 +155,46 @@ def test_the_gateway_follows_guidance_into_a_new_simulation_run():
     outs = [gw.on_guidance(_guidance(back + k, seq=4 + k)) for k in range(4)]
     assert outs[0] == [] and outs[1] == [] and outs[2] and outs[3]
     assert gw.counters.resyncs == 1
+
+
+def test_a_stream_back_after_a_pause_is_followed_as_far_as_the_pause_was_long():
+    g = TimeGate(10 * S)
+    mono = 5 * S
+    assert g.judge(T0, source="cam/1", seq=1, mono_ns=mono) is None
+    # 60 s later, locally and in the stream, same producer, seq going on
+    assert g.judge(T0 + 60 * S, source="cam/1", seq=2, mono_ns=mono + 60 * S) is None
+    # but not further than the pause allows
+    assert g.judge(T0 + 200 * S, source="cam/1", seq=3, mono_ns=mono + 61 * S) == FUTURE
+    assert g.judge(YEAR_2100, source="cam/1", seq=4, mono_ns=mono + 62 * S) == FUTURE
+
+
+def test_guidance_publishes_again_after_a_new_simulation_run():
+    """The service's own cycle guard follows the node into a new run that starts further
+    back (a restarted twin, a replay into a running deployment)."""
+    import time
+
+    from rampguide import bus as busmod
+    from services.guidance.main import GuidanceService
+    from tests.procs import free_port
+
+    bus = busmod.Bus.open(busmod.loopback_config(free_port(), mode="router"), "guidance", "a",
+                          CFG.site.name, heartbeat_period_s=None)
+    got: list[Guidance] = []
+    bus.subscribe("guidance", lambda g, _k: got.append(g))  # its own session delivers to it
+    svc = GuidanceService(CFG, bus)
+    try:
+        cycle_ns = svc.node.cycle_ns
+        t = (T0 // cycle_ns) * cycle_ns
+        for k in range(5):
+            svc.on_trajectories(_traj(t + k * cycle_ns, 1 + k), "k")
+        back = t - 600 * S
+        for k in range(6):
+            svc.on_trajectories(_traj(back + k * cycle_ns, 1 + k), "k")
+        want = svc.node.cycle_of(back + 2 * cycle_ns)
+        deadline = time.monotonic() + 5.0
+        while not any(g.cycle == want for g in got) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert any(g.cycle == want and not g.inputs_stale for g in got), [g.cycle for g in got]
+    finally:
+        svc.close()
+        bus.close()

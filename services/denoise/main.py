@@ -71,11 +71,12 @@ class DenoiseService:
 
     def on_tracks(self, msg: CameraTracks, key: str) -> None:
         with self.lock:
-            gate = self.gates.get(msg.camera_id)
+            gate = self.gates.get(key)  # per concrete key: one camera's stream
             if gate is None:
-                gate = self.gates[msg.camera_id] = TimeGate.from_config(self.params)
-            if gate.judge(msg.t_ns, source=msg.source, seq=msg.seq,
-                          now_ns=time.time_ns()) == FUTURE:
+                gate = self.gates[key] = TimeGate.from_config(self.params)
+            resyncs = gate.resyncs
+            if gate.judge(msg.t_ns, source=msg.source, seq=msg.seq, now_ns=time.time_ns(),
+                          mono_ns=time.monotonic_ns()) == FUTURE:
                 self.future += 1
                 self.drop_reason = (f"dropping cam.tracks: the last from {msg.source or '?'} "
                                     f"(camera {msg.camera_id}) at t_ns {msg.t_ns} is beyond "
@@ -88,6 +89,8 @@ class DenoiseService:
                                 msg.t_ns, self.future)
                 return
             self.drop_reason = ""
+            if gate.resyncs != resyncs:  # a new run of this camera: publish from its times
+                self.newest_ns = self.published_ns = 0
             self.fusion.on_tracks(msg)
             self.newest_ns = max(self.newest_ns, msg.t_ns)
             self.last_input_mono = time.monotonic()

@@ -19,6 +19,7 @@ cycle h on. No cycle is missed and none is published twice.
 
 from __future__ import annotations
 
+import fnmatch
 import logging
 import threading
 import time
@@ -86,6 +87,10 @@ class GuidanceService:
         if hit is None:
             return
         instance = hit[1]["instance"]
+        allowed = self.bus.publishers.get("guidance")
+        if allowed is not None and not any(fnmatch.fnmatchcase(f"{SERVICE}/{instance}", p)
+                                           for p in allowed):
+            return  # an instance the deployment does not name is no peer to defer to
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.alive.add(instance)
@@ -100,7 +105,16 @@ class GuidanceService:
             now_mono = time.monotonic()
             self.last_seen_mono = now_mono
             before = self.node.counters.future
-            g = self.node.on_trajectories(msg, now_ns=time.time_ns())
+            resyncs = self.node.counters.resyncs
+            g = self.node.on_trajectories(msg, now_ns=time.time_ns(),
+                                          mono_ns=time.monotonic_ns())
+            if self.node.counters.resyncs != resyncs:
+                # A new run of the stream: cycle numbers start afresh here too.
+                log.warning("trajectories from %s re-synchronised at t_ns %d (a restarted "
+                            "producer or a new run): cycles start afresh", msg.source, msg.t_ns)
+                self.published_cycle = -1
+                self.primary_last_cycle = -1
+                self.pending = None
             if self.node.last_dropped is not None:
                 if self.node.counters.future != before:
                     self._report_dropped(key, msg)
@@ -186,7 +200,9 @@ class GuidanceService:
         if self.node.cycle_of(msg.t_ns) != msg.cycle:
             return f"cycle {msg.cycle} is not that of its time t_ns {msg.t_ns}"
         last = self.node.last_input_ns
-        if last is not None and msg.t_ns > last + self.node.gate.max_step_ns:
+        # A stale cycle's time runs on with the silence: only a cycle from input is bounded.
+        if not msg.inputs_stale and last is not None \
+                and msg.t_ns > last + self.node.gate.max_step_ns:
             return (f"t_ns {msg.t_ns} is {(msg.t_ns - last) / 1e9:.0f} s past the newest "
                     "trajectories here")
         return ""

@@ -58,13 +58,17 @@ class GuidanceNode:
     def cycle_of(self, t_ns: int) -> int:
         return t_ns // self.cycle_ns
 
-    def on_trajectories(self, msg: Trajectories, now_ns: int | None = None) -> Guidance | None:
+    def on_trajectories(self, msg: Trajectories, now_ns: int | None = None,
+                        mono_ns: int | None = None) -> Guidance | None:
         """The Guidance of a new cycle when `msg` opens one, else None. Messages older than the
         newest seen are counted and ignored (a replayed or delayed duplicate must not rewind);
         so are messages beyond the gate's bound (now_ns: the wall clock, for input.clock
-        wall)."""
+        wall; mono_ns: a monotonic clock, so that a stream back after a pause is followed).
+        After a re-synchronisation (counters.resyncs rises) cycles start afresh: a caller that
+        guards its own cycle numbers resets them."""
         resyncs = self.gate.resyncs
-        verdict = self.gate.judge(msg.t_ns, source=msg.source, seq=msg.seq, now_ns=now_ns)
+        verdict = self.gate.judge(msg.t_ns, source=msg.source, seq=msg.seq, now_ns=now_ns,
+                                  mono_ns=mono_ns)
         if verdict is not None:
             if verdict == FUTURE:
                 self.counters.future += 1

@@ -46,9 +46,11 @@ class Gateway:
     def obu_of(self, vehicle_id: str) -> str:
         return vehicle_id if self._obu_of is None else self._obu_of(vehicle_id)
 
-    def on_guidance(self, g: Guidance, now_ns: int | None = None) -> list[ObuInstruction]:
+    def on_guidance(self, g: Guidance, now_ns: int | None = None,
+                    mono_ns: int | None = None) -> list[ObuInstruction]:
         """The instructions of one guidance cycle (none for a cycle out of order or dropped;
-        now_ns: the wall clock, for a gate that keeps it)."""
+        now_ns: the wall clock, for a gate that keeps it; mono_ns: a monotonic clock, so that
+        guidance back after a pause is followed)."""
         self.last_dropped = ""
         if self.cycle_ns and g.t_ns // self.cycle_ns != g.cycle:
             self.counters.implausible += 1
@@ -56,7 +58,8 @@ class Gateway:
             return []
         if self.gate is not None:
             resyncs = self.gate.resyncs
-            verdict = self.gate.judge(g.t_ns, source=g.source, seq=g.seq, now_ns=now_ns)
+            verdict = self.gate.judge(g.t_ns, source=g.source, seq=g.seq, now_ns=now_ns,
+                                      mono_ns=mono_ns)
             if verdict == FUTURE:
                 self.counters.future += 1
                 self.last_dropped = f"t_ns {g.t_ns} is beyond the input bound"

@@ -306,7 +306,7 @@ class GatewayService:
 
     def on_guidance(self, g: Guidance, key: str) -> None:
         with self.lock:
-            out = self.core.on_guidance(g, now_ns=time.time_ns())
+            out = self.core.on_guidance(g, now_ns=time.time_ns(), mono_ns=time.monotonic_ns())
             if self.core.last_dropped:
                 # Neither the cycle nor the clock moves for it; the heartbeat says so while
                 # nothing else arrives.
