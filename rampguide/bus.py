@@ -428,7 +428,7 @@ class Bus:
             try:
                 extra = {str(k): int(v) for k, v in source().items()}
             except Exception as e:
-                self._drop("heartbeat_errors", None, "heartbeat", "counter source failed", e)
+                self.drop("heartbeat_errors", None, "heartbeat", "counter source failed", e)
                 continue
             for k, v in extra.items():
                 out.setdefault(k, v)
@@ -444,9 +444,11 @@ class Bus:
             per = f"{counter}.{topic_name}"
             self._counters[per] = self._counters.get(per, 0) + 1
 
-    def _drop(self, counter: str, topic_name: str | None, key_expr: str, what: str,
-              error: BaseException) -> None:
-        """Count a dropped message or failed call and report it, throttled per key."""
+    def drop(self, counter: str, topic_name: str | None, key_expr: str, what: str,
+             error: BaseException) -> None:
+        """Count a dropped message or failed call (`counter`, and `counter.topic`) and report
+        it in the log, throttled per counter and key: for the bus's own drops and a service's
+        (a message it refuses after the bus has delivered it)."""
         now = time.monotonic()
         with self._lock:
             self._bump(counter, topic_name)
@@ -534,12 +536,12 @@ class Bus:
                 try:
                     msg = messages.decode(sample.payload.to_bytes(), type_)
                 except SchemaError as e:
-                    self._drop("decode_errors", topic_name, key, "dropped an invalid message", e)
+                    self.drop("decode_errors", topic_name, key, "dropped an invalid message", e)
                     return
                 allowed = self.publishers.get(topic_name) if self.publishers else None
                 if allowed is not None and not any(fnmatch.fnmatchcase(msg.source, pattern)
                                                    for pattern in allowed):
-                    self._drop("unauthorised", topic_name, key, "dropped a message",
+                    self.drop("unauthorised", topic_name, key, "dropped a message",
                                PermissionError(f"{msg.source or 'no source'} may not publish "
                                                f"{topic_name} in this deployment (deploy "
                                                "file: outputs, [publishers])"))
@@ -548,9 +550,9 @@ class Bus:
                 try:
                     callback(msg, key)
                 except Exception as e:
-                    self._drop("callback_errors", topic_name, key, "callback failed", e)
+                    self.drop("callback_errors", topic_name, key, "callback failed", e)
             except Exception as e:  # a bug in the bus itself; still never into Zenoh
-                self._drop("callback_errors", topic_name, key, "bus delivery failed", e)
+                self.drop("callback_errors", topic_name, key, "bus delivery failed", e)
 
         subscriber = self.session.declare_subscriber(key_expr, on_sample)
         sub = Subscription(self, topic, key_expr, subscriber)
@@ -592,7 +594,7 @@ class Bus:
             except Exception as e:
                 if self._closed:
                     return
-                self._drop("heartbeat_errors", None, "heartbeat", "heartbeat failed", e)
+                self.drop("heartbeat_errors", None, "heartbeat", "heartbeat failed", e)
             if self._stop.wait(period_s):
                 return
 

@@ -56,7 +56,6 @@ class DenoiseService:
         self.params = p
         self.future = 0
         self.drop_reason = ""  # why the last frame was dropped ('' once one is taken again)
-        self._future_logged = 0.0
         self.last_input_mono: float | None = None
         self.equipped: frozenset[str] = frozenset()
         self.bindings_mono: float | None = None
@@ -81,12 +80,9 @@ class DenoiseService:
                 self.drop_reason = (f"dropping cam.tracks: the last from {msg.source or '?'} "
                                     f"(camera {msg.camera_id}) at t_ns {msg.t_ns} is beyond "
                                     "the input bound")
-                now = time.monotonic()
-                if now - self._future_logged > busmod.LOG_INTERVAL_S:
-                    self._future_logged = now
-                    log.warning("dropped cam.tracks on %s from %s: t_ns %d is beyond the input "
-                                "bound (%d dropped so far)", key or "?", msg.source or "?",
-                                msg.t_ns, self.future)
+                self.bus.drop("future", "cam.tracks", key or "?", "dropped cam.tracks",
+                              ValueError(f"from {msg.source or '?'}: t_ns {msg.t_ns} is beyond "
+                                         "the input bound"))
                 return
             self.drop_reason = ""
             if gate.resyncs != resyncs:  # a new run of this camera: publish from its times

@@ -58,8 +58,6 @@ class GuidanceService:
         self.last_input_mono: float | None = None  # trajectories last accepted
         self.last_seen_mono: float | None = None   # trajectories last received
         self.ignored_peer_cycles = 0
-        self.ignored_logged_mono = 0.0
-        self.dropped_logged_mono = 0.0
         self.alive: set[str] = set()
         self.stop = threading.Event()
         self.tick_s = min(0.1, cycle_s / 4)
@@ -117,7 +115,11 @@ class GuidanceService:
                 self.pending = None
             if self.node.last_dropped is not None:
                 if self.node.counters.future != before:
-                    self._report_dropped(key, msg)
+                    last = self.node.last_input_ns
+                    self.bus.drop("future", "trajectories", key, "dropped trajectories",
+                                  ValueError(f"from {msg.source}: t_ns {msg.t_ns} is beyond the "
+                                             f"input bound (newest accepted {last}; "
+                                             "input.max_step_s, input.clock)"))
                 return
             self.last_input_mono = now_mono
             if g is None:
@@ -172,11 +174,8 @@ class GuidanceService:
             why = self._implausible(msg)
             if why:
                 self.ignored_peer_cycles += 1
-                now = time.monotonic()
-                if now - self.ignored_logged_mono > busmod.LOG_INTERVAL_S:
-                    self.ignored_logged_mono = now
-                    log.warning("ignored guidance on %s from %s: %s (%d ignored so far)", key,
-                                msg.source, why, self.ignored_peer_cycles)
+                self.bus.drop("ignored_peer_cycles", "guidance", key, "ignored a peer's cycle",
+                              ValueError(f"from {msg.source}: {why}"))
                 return
             self.primary = instance
             self.primary_last_mono = time.monotonic()
@@ -206,16 +205,6 @@ class GuidanceService:
             return (f"t_ns {msg.t_ns} is {(msg.t_ns - last) / 1e9:.0f} s past the newest "
                     "trajectories here")
         return ""
-
-    def _report_dropped(self, key: str, msg: Trajectories) -> None:
-        now = time.monotonic()
-        if now - self.dropped_logged_mono > busmod.LOG_INTERVAL_S:
-            self.dropped_logged_mono = now
-            last = self.node.last_input_ns
-            log.warning("dropped trajectories on %s from %s: t_ns %d is beyond the input bound "
-                        "(newest accepted %s; input.max_step_s, input.clock); %d dropped so far",
-                        key, msg.source, msg.t_ns, "none" if last is None else str(last),
-                        self.node.counters.future)
 
     def counters(self) -> dict[str, int]:
         c = self.node.counters

@@ -181,7 +181,6 @@ class GatewayService:
         self.binder = Binder(binding_config(p), self.geo) if radio is not None else None
         self.core = Gateway(obu_of=self._obu_of, cycle_ns=int(round(self.cycle_s * 1e9)),
                             gate=TimeGate.from_config(p))
-        self._dropped_logged = 0.0
         self.last_guidance_ns = self.clock()
         self.last_t_ns = 0
         self.distance_to_merge_m: dict[str, float] = {}
@@ -313,12 +312,8 @@ class GatewayService:
                 self.bus.healthy = False
                 self.bus.unhealthy_reason = (f"dropping guidance: from {g.source} on {key}: "
                                              f"{self.core.last_dropped}")
-                now = time.monotonic()
-                if now - self._dropped_logged > busmod.LOG_INTERVAL_S:
-                    self._dropped_logged = now
-                    c = self.core.counters
-                    log.warning("dropped guidance on %s from %s: %s (%d dropped so far)", key,
-                                g.source, self.core.last_dropped, c.implausible + c.future)
+                self.bus.drop("dropped", "guidance", key, "dropped guidance",
+                              ValueError(f"from {g.source}: {self.core.last_dropped}"))
                 return
             self.bus.healthy = True
             self.clock.observe(g.t_ns)
