@@ -19,6 +19,7 @@ cycle h on. No cycle is missed and none is published twice.
 
 from __future__ import annotations
 
+import dataclasses
 import fnmatch
 import logging
 import threading
@@ -207,12 +208,9 @@ class GuidanceService:
         return ""
 
     def counters(self) -> dict[str, int]:
-        c = self.node.counters
-        return {"guidance.cycles": c.cycles, "guidance.stale_cycles": c.stale_cycles,
-                "guidance.rejected_inputs": c.rejected_inputs,
-                "guidance.out_of_order": c.out_of_order, "guidance.future": c.future,
-                "guidance.resyncs": c.resyncs,
-                "guidance.ignored_peer_cycles": self.ignored_peer_cycles}
+        out = {f"guidance.{k}": v for k, v in dataclasses.asdict(self.node.counters).items()}
+        out["guidance.ignored_peer_cycles"] = self.ignored_peer_cycles
+        return out
 
     def on_control(self, msg: Control, _key: str) -> None:
         with self.lock:
